@@ -1,0 +1,1 @@
+"""Artoo edge runtime: numpy + onnxruntime only (never torch)."""

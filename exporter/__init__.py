@@ -1,0 +1,1 @@
+"""Artoo exporter: training, ONNX export and evaluation (torch)."""
