@@ -1,0 +1,585 @@
+"""Audio files and sound devices for the edge runtime (numpy + soundfile + sounddevice).
+
+Files
+    load_wav(path, sample_rate)   any rate / channel count / subtype -> float32 mono
+    write_wav(path, wav, sample_rate)   16-bit PCM, clipped to [-1, 1]
+    resample(x, sr_in, sr_out)    band-limited, numpy only (no scipy)
+
+Devices (PortAudio via sounddevice, imported lazily so that file-only use, e.g.
+``--input FILE``, works on a machine without PortAudio)
+    list_devices(kind) / format_device_list(kind) / find_device(query, kind)
+    RingBuffer + open_input_stream(...)   streaming capture for the receiver
+    play(wav, device, sample_rate, volume)   blocking playback via an OutputStream
+
+Every user-facing failure is an AudioIOError with a short message (one line, or one
+line plus an indented device list) that names the file or device; callers print
+``str(err)`` instead of a traceback.
+"""
+from __future__ import annotations
+
+import math
+import os
+import threading
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+import soundfile as sf
+
+from .config import AUDIO
+
+__all__ = [
+    "AudioIOError",
+    "load_wav",
+    "write_wav",
+    "resample",
+    "list_devices",
+    "find_device",
+    "format_device_list",
+    "RingBuffer",
+    "open_input_stream",
+    "play",
+    "PLAY_LEAD_S",
+    "PLAY_TAIL_S",
+]
+
+# Silence appended by play(): PortAudio (ALSA/pulse) drops the last ~30 ms of a stream.
+PLAY_TAIL_S = 0.15
+# Silence prepended by play(): PulseAudio drops the first ~10-20 ms of every new
+# playback stream (measured on the loopback with PortAudio, aplay and pacat alike).
+PLAY_LEAD_S = 0.03
+
+
+class AudioIOError(Exception):
+    """A user-facing audio file or device error; ``str(err)`` is meant to be printed."""
+
+
+def _one_line(msg: object) -> str:
+    return " ".join(str(msg).split())
+
+
+# ----------------------------------------------------------------------------------------
+# Resampling
+# ----------------------------------------------------------------------------------------
+# FFT-based, processed in overlapping blocks ("overlap-save"):
+#   * each block of the (zero-padded) input, with `margin` extra samples on both sides,
+#     is low-pass filtered in the frequency domain by a Kaiser-windowed sinc FIR h
+#     (stopband attenuation _ATTEN_DB) and its spectrum is truncated / zero-extended to
+#     the output length, which evaluates the band-limited signal at the output instants;
+#   * only the block's centre is kept. The margin covers h's half length plus a guard for
+#     the interpolation kernel, so block seams are not measurable (< -100 dB).
+# Passband: flat (ripple ~1e-5) up to 0.95 x the lower Nyquist frequency
+# (7.6 kHz at 16 kHz out); stopband >= _ATTEN_DB from min(out Nyquist, 0.98 x in
+# Nyquist). Aligned so that output sample j sits at input time j * sr_in / sr_out.
+_ATTEN_DB = 100.0
+_PASS_FRAC = 0.95
+_BLOCK_TARGET = 1 << 14          # input samples per FFT segment (at least)
+_BATCH_SAMPLES = 1 << 17         # segment samples per numpy FFT call (cache-sized)
+
+
+@lru_cache(maxsize=16)
+def _resample_plan(sr_in: int, sr_out: int) -> tuple[int, int, int, np.ndarray]:
+    """(up, down, margin_in, h) for sr_in -> sr_out; h is the FIR at the input rate."""
+    g = math.gcd(sr_in, sr_out)
+    up, down = sr_out // g, sr_in // g
+    nyq_in, nyq_out = sr_in / 2.0, sr_out / 2.0
+    f_stop = min(nyq_out, 0.98 * nyq_in)
+    f_pass = f_stop - (1.0 - _PASS_FRAC) * min(nyq_in, nyq_out)
+    cutoff = 0.5 * (f_pass + f_stop) / sr_in           # cycles / input sample
+    width = (f_stop - f_pass) / sr_in
+    n_taps = int(math.ceil((_ATTEN_DB - 7.95) / (2.285 * 2.0 * math.pi * width))) | 1
+    beta = 0.1102 * (_ATTEN_DB - 8.7)
+    half = n_taps // 2
+    n = np.arange(-half, half + 1, dtype=np.float64)
+    h = 2.0 * cutoff * np.sinc(2.0 * cutoff * n) * np.kaiser(n_taps, beta)
+    # Guard for the implicit interpolation kernel: its length scales with the gap
+    # between the stopband edge and the input Nyquist frequency.
+    gap = (nyq_in - f_stop) / sr_in
+    guard = int(math.ceil(4.0 / gap)) + 8
+    margin = -(-(half + guard) // down) * down         # multiple of `down`
+    return up, down, margin, h
+
+
+@lru_cache(maxsize=16)
+def _filter_spectrum(sr_in: int, sr_out: int, seg_in: int, seg_out: int) -> np.ndarray:
+    """Real frequency response of h on the first min(seg_in, seg_out)//2+1 bins, scaled."""
+    _, _, _, h = _resample_plan(sr_in, sr_out)
+    half = len(h) // 2
+    buf = np.zeros(seg_in, dtype=np.float64)
+    buf[: half + 1] = h[half:]                         # centred at sample 0 (circularly)
+    buf[seg_in - half:] = h[:half]
+    n_bins = min(seg_in, seg_out) // 2 + 1
+    H = (np.fft.rfft(buf)[:n_bins].real * (seg_out / seg_in)).astype(np.float32)
+    H.setflags(write=False)                            # shared via the cache
+    return H
+
+
+def _resample_1d(x: np.ndarray, sr_in: int, sr_out: int) -> np.ndarray:
+    up, down, margin, _ = _resample_plan(sr_in, sr_out)
+    n_in = x.shape[0]
+    n_out = -(-n_in * up // down)
+    q_margin = margin // down
+    # Segment = down * q_seg input samples (q_seg a power of two: FFT-friendly sizes).
+    want = max(4 * q_margin, -(-min(_BLOCK_TARGET, n_in + 2 * margin) // down))
+    q_seg = 1 << max(0, (want - 1).bit_length())
+    q_core = q_seg - 2 * q_margin
+    seg_in, seg_out = down * q_seg, up * q_seg
+    core_in, core_out, margin_out = down * q_core, up * q_core, up * q_margin
+    n_blocks = max(1, -(-n_in // core_in))
+    xpad = np.zeros(2 * margin + n_blocks * core_in, dtype=np.float32)
+    xpad[margin: margin + n_in] = x
+    H = _filter_spectrum(sr_in, sr_out, seg_in, seg_out)
+    n_bins = H.shape[0]
+    segs = np.lib.stride_tricks.sliding_window_view(xpad, seg_in)[::core_in]
+    out = np.empty(n_blocks * core_out, dtype=np.float32)
+    per_batch = max(1, _BATCH_SAMPLES // seg_in)
+    for b0 in range(0, n_blocks, per_batch):
+        X = np.fft.rfft(segs[b0: b0 + per_batch], axis=-1)
+        Y = np.zeros((X.shape[0], seg_out // 2 + 1), dtype=X.dtype)
+        Y[:, :n_bins] = X[:, :n_bins] * H
+        y = np.fft.irfft(Y, n=seg_out, axis=-1)
+        out[b0 * core_out: (b0 + X.shape[0]) * core_out] = (
+            y[:, margin_out: margin_out + core_out].reshape(-1))
+    return out[:n_out]
+
+
+def resample(x: np.ndarray, sr_in: int, sr_out: int) -> np.ndarray:
+    """Band-limited resampling of ``x`` (shape (n,) or (n, channels)) to float32.
+
+    numpy-only FFT/overlap-save implementation with a Kaiser-windowed sinc low-pass
+    (>= 100 dB stopband, flat to 0.95 x the lower Nyquist). The output has
+    ceil(n * sr_out / sr_in) samples; sample j is at input time j * sr_in / sr_out.
+    60 s of 48 kHz audio takes well under 0.1 s.
+    """
+    for name, sr in (("sr_in", sr_in), ("sr_out", sr_out)):
+        if not float(sr).is_integer() or sr <= 0:
+            raise ValueError(f"{name} must be a positive integer sample rate, got {sr!r}")
+    sr_in, sr_out = int(sr_in), int(sr_out)
+    x = np.asarray(x, dtype=np.float32)
+    if x.ndim not in (1, 2):
+        raise ValueError(f"resample expects shape (n,) or (n, channels), got {x.shape}")
+    if sr_in == sr_out:
+        return x.copy()
+    if x.shape[0] == 0:
+        n_out = 0
+        return np.zeros((n_out,) + x.shape[1:], dtype=np.float32)
+    if x.ndim == 1:
+        return _resample_1d(x, sr_in, sr_out)
+    return np.stack([_resample_1d(x[:, c], sr_in, sr_out) for c in range(x.shape[1])], axis=1)
+
+
+# ----------------------------------------------------------------------------------------
+# Files
+# ----------------------------------------------------------------------------------------
+_SF_ERRORS: tuple[type[BaseException], ...] = (RuntimeError, OSError, ValueError, TypeError)
+if hasattr(sf, "LibsndfileError"):
+    _SF_ERRORS = (sf.LibsndfileError,) + _SF_ERRORS   # type: ignore[attr-defined]
+
+
+def _sf_reason(err: BaseException) -> str:
+    reason = getattr(err, "error_string", None) or str(err)
+    return _one_line(reason).rstrip(".")
+
+
+def _downmix(x: np.ndarray) -> np.ndarray:
+    """(n, ch) -> (n,) channel average (column sums: far faster than mean(axis=1))."""
+    if x.shape[1] == 1:
+        return x[:, 0]
+    mono = x[:, 0].astype(np.float32, copy=True)
+    for c in range(1, x.shape[1]):
+        mono += x[:, c]
+    mono *= np.float32(1.0 / x.shape[1])
+    return mono
+
+
+def load_wav(path: str | os.PathLike, sample_rate: int = AUDIO.sample_rate) -> np.ndarray:
+    """Read an audio file as float32 mono at ``sample_rate``.
+
+    Any format/subtype libsndfile reads (WAV, FLAC, OGG, ...), any rate and channel
+    count: channels are averaged, the rate is converted with :func:`resample`.
+    Raises AudioIOError (one line, naming the file) for a missing file, a directory,
+    an unreadable/corrupt file or a file without audio frames.
+    """
+    p = os.fspath(path)
+    if os.path.isdir(p):
+        raise AudioIOError(f"{p}: is a directory, not an audio file")
+    if not os.path.exists(p):
+        raise AudioIOError(f"{p}: audio file not found")
+    if not os.access(p, os.R_OK):
+        raise AudioIOError(f"{p}: permission denied")
+    if os.path.getsize(p) == 0:
+        raise AudioIOError(f"{p}: file is empty (0 bytes), not an audio file")
+    try:
+        with sf.SoundFile(p) as f:
+            sr_in = int(f.samplerate)
+            data = f.read(dtype="float32", always_2d=True)
+    except _SF_ERRORS as e:
+        raise AudioIOError(f"{p}: cannot read as audio ({_sf_reason(e)})") from e
+    if data.shape[0] == 0:
+        raise AudioIOError(f"{p}: contains no audio (0 frames)")
+    if data.shape[1] == 0 or sr_in <= 0:
+        raise AudioIOError(f"{p}: invalid audio header ({data.shape[1]} channels, {sr_in} Hz)")
+    mono = _downmix(data)
+    if not np.all(np.isfinite(mono)):   # float files can carry NaN/inf; never pass them on
+        mono = np.nan_to_num(mono, nan=0.0, posinf=1.0, neginf=-1.0)
+    if sr_in != sample_rate:
+        mono = resample(mono, sr_in, sample_rate)
+    return np.ascontiguousarray(mono, dtype=np.float32)
+
+
+def write_wav(path: str | os.PathLike, wav: np.ndarray,
+              sample_rate: int = AUDIO.sample_rate) -> None:
+    """Write ``wav`` (float, shape (n,) or (n, channels)) as 16-bit PCM WAV.
+
+    Samples are clipped to [-1, 1] (NaN -> 0, +-inf -> +-1) and scaled by 32768 with
+    saturation at the int16 limits, so nothing wraps and load_wav() reads back within
+    half an LSB.
+    """
+    p = os.fspath(path)
+    x = np.asarray(wav, dtype=np.float32)
+    if x.ndim not in (1, 2):
+        raise ValueError(f"write_wav expects shape (n,) or (n, channels), got {x.shape}")
+    x = np.clip(np.nan_to_num(x, nan=0.0, posinf=1.0, neginf=-1.0), -1.0, 1.0)
+    # x * 32768 (libsndfile's read scale, so write/read round-trips within 1/2 LSB),
+    # clipped to the int16 range: +1.0 -> 32767, -1.0 -> -32768, never wraps.
+    pcm = np.clip(np.round(x.astype(np.float64) * 32768.0), -32768, 32767).astype(np.int16)
+    try:
+        sf.write(p, pcm, int(sample_rate), subtype="PCM_16", format="WAV")
+    except _SF_ERRORS as e:
+        raise AudioIOError(f"{p}: cannot write WAV ({_sf_reason(e)})") from e
+
+
+# ----------------------------------------------------------------------------------------
+# Devices
+# ----------------------------------------------------------------------------------------
+_KINDS = ("input", "output", None)
+
+
+def _sd() -> Any:
+    """Import sounddevice on first use, turning a missing PortAudio into AudioIOError."""
+    try:
+        import sounddevice
+    except OSError as e:   # sounddevice raises OSError('PortAudio library not found')
+        raise AudioIOError(
+            "PortAudio library not found; install it with `sudo apt-get install "
+            "libportaudio2` (only live audio needs it; --input FILE works without)") from e
+    except ImportError as e:
+        raise AudioIOError(
+            "python package 'sounddevice' is not installed; `pip install sounddevice` "
+            "(only live audio needs it)") from e
+    return sounddevice
+
+
+def _check_kind(kind: str | None) -> None:
+    if kind not in _KINDS:
+        raise ValueError(f"kind must be 'input', 'output' or None, got {kind!r}")
+
+
+def _default_index(sd: Any, kind: str) -> int | None:
+    try:
+        d = sd.query_devices(kind=kind)
+        return int(d["index"]) if d is not None else None
+    except Exception:   # no default device of that kind (PortAudioError) or odd backend
+        return None
+
+
+def list_devices(kind: str | None = None) -> list[dict]:
+    """Devices PortAudio offers, optionally only those with input/output channels.
+
+    Each dict: index, name, hostapi (name), max_input_channels, max_output_channels,
+    default_samplerate, default_input, default_output (bools).
+    """
+    _check_kind(kind)
+    sd = _sd()
+    try:
+        devices = list(sd.query_devices())
+    except Exception as e:
+        raise AudioIOError(f"cannot list audio devices: {_one_line(e)}") from e
+    try:
+        hostapis = [str(h["name"]) for h in sd.query_hostapis()]
+    except Exception:
+        hostapis = []
+    def_in, def_out = _default_index(sd, "input"), _default_index(sd, "output")
+    result = []
+    for pos, d in enumerate(devices):
+        n_in = int(d.get("max_input_channels", 0))
+        n_out = int(d.get("max_output_channels", 0))
+        if (kind == "input" and n_in < 1) or (kind == "output" and n_out < 1):
+            continue
+        index = int(d.get("index", pos))
+        api = d.get("hostapi", "")
+        api_name = hostapis[api] if isinstance(api, int) and 0 <= api < len(hostapis) else str(api)
+        result.append({
+            "index": index,
+            "name": str(d.get("name", f"device {index}")),
+            "hostapi": api_name,
+            "max_input_channels": n_in,
+            "max_output_channels": n_out,
+            "default_samplerate": float(d.get("default_samplerate", 0.0)),
+            "default_input": index == def_in,
+            "default_output": index == def_out,
+        })
+    return result
+
+
+def _device_line(d: dict) -> str:
+    mark = {(True, True): "*", (True, False): ">", (False, True): "<"}.get(
+        (d["default_input"], d["default_output"]), " ")
+    api = f", {d['hostapi']}" if d["hostapi"] else ""
+    return (f"{mark} {d['index']:>3}  {d['name']}{api} "
+            f"({d['max_input_channels']} in, {d['max_output_channels']} out, "
+            f"{d['default_samplerate']:.0f} Hz)")
+
+
+def _kind_word(kind: str | None) -> str:
+    return f"{kind} device" if kind else "audio device"
+
+
+def format_device_list(kind: str | None = None) -> str:
+    """Human-readable device table for ``--list-devices`` (> default input, < default
+    output, * both)."""
+    devices = list_devices(kind)
+    if not devices:
+        return f"no {_kind_word(kind)}s found"
+    title = f"{_kind_word(kind).capitalize()}s (> default input, < default output, * both):"
+    return "\n".join([title] + ["  " + _device_line(d) for d in devices])
+
+
+def _candidates(devices: list[dict]) -> str:
+    return "\n".join("    " + _device_line(d) for d in devices) or "    (none)"
+
+
+def find_device(query: str | int | None, kind: str | None = None) -> int | None:
+    """Resolve a user's device choice to a PortAudio index (None = the default device).
+
+    ``query``: None/"" -> None; a pure integer ("3") -> that index; otherwise a
+    case-insensitive substring of the device name (an exact name wins over substring
+    matches). ``kind`` restricts the search to devices with input/output channels.
+    Raises AudioIOError listing the candidates when nothing or several devices match.
+    """
+    _check_kind(kind)
+    if query is None:
+        return None
+    if isinstance(query, (int, np.integer)) and not isinstance(query, bool):
+        q = str(int(query))
+    else:
+        q = str(query).strip()
+    if not q:
+        return None
+    devices = list_devices(kind)
+    what = _kind_word(kind)
+    if q.isdigit():
+        idx = int(q)
+        for d in devices:
+            if d["index"] == idx:
+                return idx
+        raise AudioIOError(f"no {what} with index {idx}; {what}s are:\n" + _candidates(devices))
+    ql = q.lower()
+    matches = [d for d in devices if ql in d["name"].lower()]
+    if len(matches) == 1:
+        return matches[0]["index"]
+    exact = [d for d in matches if d["name"].lower() == ql]
+    if len(exact) == 1:
+        return exact[0]["index"]
+    if not matches:
+        raise AudioIOError(f"no {what} name contains '{q}'; {what}s are:\n" + _candidates(devices))
+    raise AudioIOError(
+        f"'{q}' matches {len(matches)} {what}s; use a longer part of the name or the "
+        f"index:\n" + _candidates(matches))
+
+
+def _resolve(device: int | str | None, kind: str) -> int | None:
+    if device is None or isinstance(device, (int, np.integer)):
+        return None if device is None else int(device)
+    return find_device(device, kind)
+
+
+# ----------------------------------------------------------------------------------------
+# Streaming capture
+# ----------------------------------------------------------------------------------------
+class RingBuffer:
+    """Fixed-capacity float32 FIFO from the audio callback thread to the main thread.
+
+    Concurrency: one producer (the PortAudio callback calls :meth:`write`) and any
+    consumer (normally the main thread calls :meth:`read_available`). All state is
+    guarded by one ``threading.Lock``, held only for the copy of one chunk (no
+    allocation, no I/O), so the callback never waits long.
+
+    Overflow policy: when a write does not fit, the *oldest* unread samples are
+    discarded, so the reader always gets the most recent ``capacity`` samples and
+    latency stays bounded. ``overflows`` counts writes that had to discard and
+    ``dropped`` the samples lost. ``input_overflows`` counts PortAudio's own
+    ``status.input_overflow`` events (set by :func:`open_input_stream`).
+    """
+
+    def __init__(self, capacity: int):
+        if capacity < 1:
+            raise ValueError("RingBuffer capacity must be >= 1")
+        self.capacity = int(capacity)
+        self._buf = np.zeros(self.capacity, dtype=np.float32)
+        self._cond = threading.Condition(threading.Lock())
+        self._written = 0      # samples ever written
+        self._read = 0         # absolute position of the oldest unread sample
+        self.overflows = 0
+        self.dropped = 0
+        self.input_overflows = 0
+
+    @property
+    def available(self) -> int:
+        with self._cond:
+            return self._written - self._read
+
+    @property
+    def total_written(self) -> int:
+        with self._cond:
+            return self._written
+
+    def write(self, chunk: np.ndarray) -> None:
+        """Append samples (shape (n,) or (n, channels): channels are averaged)."""
+        x = np.asarray(chunk, dtype=np.float32)
+        if x.ndim == 2:
+            x = _downmix(x)
+        x = x.reshape(-1)
+        n, cap = x.shape[0], self.capacity
+        if n == 0:
+            return
+        with self._cond:
+            unread = self._written - self._read
+            if n >= cap:                       # the chunk alone fills the ring
+                self.dropped += unread + (n - cap)
+                self.overflows += 1
+                self._written += n
+                self._read = self._written - cap
+                tail = x[n - cap:]
+                start = self._read % cap      # where the oldest kept sample belongs
+                self._buf[start:] = tail[: cap - start]
+                self._buf[:start] = tail[cap - start:]
+            else:
+                excess = unread + n - cap
+                if excess > 0:
+                    self.overflows += 1
+                    self.dropped += excess
+                    self._read += excess
+                start = self._written % cap
+                first = min(n, cap - start)
+                self._buf[start: start + first] = x[:first]
+                if first < n:
+                    self._buf[: n - first] = x[first:]
+                self._written += n
+            self._cond.notify_all()
+
+    def read_available(self) -> np.ndarray:
+        """Return (and consume) every unread sample, oldest first (may be empty)."""
+        with self._cond:
+            n = self._written - self._read
+            start = self._read % self.capacity
+            first = min(n, self.capacity - start)
+            out = np.empty(n, dtype=np.float32)
+            out[:first] = self._buf[start: start + first]
+            out[first:] = self._buf[: n - first]
+            self._read = self._written
+            return out
+
+    def clear(self) -> None:
+        """Discard unread samples (not counted as overflow)."""
+        with self._cond:
+            self._read = self._written
+
+    def wait(self, min_available: int = 1, timeout: float | None = None) -> bool:
+        """Block until at least ``min_available`` unread samples exist; False on timeout."""
+        with self._cond:
+            return self._cond.wait_for(
+                lambda: self._written - self._read >= min_available, timeout)
+
+    def note_input_overflow(self) -> None:
+        with self._cond:
+            self.input_overflows += 1
+
+
+def open_input_stream(device: int | str | None, sample_rate: int = AUDIO.sample_rate,
+                      blocksize: int = 0, ring: RingBuffer | None = None) -> Any:
+    """Open (not start) a mono float32 ``sounddevice.InputStream`` feeding ``ring``.
+
+    Use it as ``with open_input_stream(dev, 16000, 320, ring) as s: ...`` (or
+    ``s.start()``/``s.close()``). The callback copies each block into ``ring`` and
+    counts ``status.input_overflow`` in ``ring.input_overflows``. Note: a PulseAudio
+    monitor source can take up to ~2 s to deliver its first block; wait with
+    ``ring.wait(1, timeout=...)`` before relying on the capture.
+    """
+    if ring is None:
+        raise ValueError("open_input_stream needs a RingBuffer")
+    sd = _sd()
+    dev = _resolve(device, "input")
+
+    def callback(indata, frames, time_info, status):  # PortAudio thread
+        if status.input_overflow:
+            ring.note_input_overflow()
+        ring.write(indata[:, 0] if indata.shape[1] == 1 else _downmix(indata))
+
+    try:
+        return sd.InputStream(device=dev, samplerate=float(sample_rate), blocksize=int(blocksize),
+                              channels=1, dtype="float32", callback=callback)
+    except Exception as e:
+        raise AudioIOError(f"cannot open input device {_describe(dev, 'input')} at "
+                           f"{sample_rate} Hz: {_one_line(e)}") from e
+
+
+def _describe(dev: int | None, kind: str) -> str:
+    if dev is None:
+        return f"(default {kind})"
+    try:
+        return f"{dev} ({_sd().query_devices(dev)['name']})"
+    except Exception:
+        return str(dev)
+
+
+def play(wav: np.ndarray, device: int | str | None = None,
+         sample_rate: int = AUDIO.sample_rate, volume: float = 1.0,
+         lead_s: float = PLAY_LEAD_S) -> int:
+    """Play ``wav`` (float, mono) and block until PortAudio has played all of it.
+
+    The signal is scaled by ``volume``, clipped to [-1, 1] and padded with
+    PLAY_TAIL_S (150 ms) of silence at the end, since PortAudio loses the last
+    ~30 ms of a stream, and ``lead_s`` (default 30 ms) at the start, since PulseAudio
+    drops the first ~10-20 ms of a new stream. ``device``: index, name query (see
+    find_device) or None for the default output. Uses a callback OutputStream (no
+    full-duplex playrec, which underruns at 16 kHz). Returns the number of
+    output-underflow events PortAudio reported.
+    """
+    if not volume >= 0:
+        raise ValueError(f"volume must be >= 0, got {volume!r}")
+    x = np.asarray(wav, dtype=np.float32)
+    if x.ndim == 2:
+        x = _downmix(x)
+    x = np.clip(np.nan_to_num(x.reshape(-1), nan=0.0) * np.float32(volume), -1.0, 1.0)
+    x = np.concatenate([np.zeros(int(round(max(0.0, lead_s) * sample_rate)), np.float32), x,
+                        np.zeros(int(round(PLAY_TAIL_S * sample_rate)), np.float32)])
+    sd = _sd()
+    dev = _resolve(device, "output")
+    done = threading.Event()
+    state = {"pos": 0, "underflows": 0}
+
+    def callback(outdata, frames, time_info, status):  # PortAudio thread
+        if status.output_underflow:
+            state["underflows"] += 1
+        pos = state["pos"]
+        chunk = x[pos: pos + frames]
+        n = chunk.shape[0]
+        outdata[:n, 0] = chunk
+        if n < frames:
+            outdata[n:] = 0.0
+            raise sd.CallbackStop
+        state["pos"] = pos + n
+
+    try:
+        stream = sd.OutputStream(device=dev, samplerate=float(sample_rate), channels=1,
+                                 dtype="float32", callback=callback, finished_callback=done.set)
+    except Exception as e:
+        raise AudioIOError(f"cannot open output device {_describe(dev, 'output')} at "
+                           f"{sample_rate} Hz: {_one_line(e)}") from e
+    duration = x.shape[0] / float(sample_rate)
+    with stream:
+        if not done.wait(timeout=duration + 10.0):
+            raise AudioIOError(f"playback on {_describe(dev, 'output')} did not finish "
+                               f"within {duration + 10.0:.1f} s (device stalled?)")
+    return int(state["underflows"])
