@@ -1,0 +1,440 @@
+"""artoo-train: co-train the TTS transmitter and the Conformer-CTC receiver.
+
+Three-phase curriculum (paper IV-B), with phase boundaries as fractions of
+--steps (defaults 20% / 45%, wider than the paper's 7% / 23% because a CPU
+schedule has far fewer steps and the ASR needs ~1k steps to learn the PS):
+
+  phase 0  ASR learns PS audio through the waveform channel; TTS imitates the
+           PS mel (L1) and its durations. No CTC gradient reaches the TTS.
+  phase 1  alpha ramps 0 -> 1: CTC on TTS output flows back into the TTS with
+           weight alpha; the PS mel loss decays to a floor; the mel-domain SNR
+           curriculum goes from 30 to -5 dB.
+  phase 2  full co-training: CTC on TTS_MEL and TTS_WAV, round-trip loss
+           |M - Mel(GL(M))|, energy / smoothness / band-limit regularisers, and
+           a small PS reference term so the receiver keeps decoding PS.
+
+Beyond the paper, the TTS output also takes the deployment path during
+training: TTS mel -> Griffin-Lim -> waveform channel (clipping, reverb, drift,
+noise, ...) -> numpy mel front end -> ASR. Griffin-Lim and the numpy channel
+are not differentiable, so a straight-through estimator carries the gradient:
+the ASR sees exactly the received mel, and the TTS receives the gradient as if
+the channel were the identity in the mel domain. Items with clock drift are
+detached (their frames no longer line up with the TTS frames).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+# Passive OpenMP waits: on a shared 2-core machine, spinning threads thrash
+# (measured here: 5-10x slower steps under load). Must precede importing torch.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
+
+from edge_runtime import vocab
+from edge_runtime.config import AUDIO, FRAME
+from edge_runtime.mel import logmel, normalize_rms
+from edge_runtime.preamble import assemble, message_offset
+from edge_runtime.synth import synthesize
+
+from . import channel as ch
+from .corpus import build_corpus
+from .features import TorchFrontEnd
+from .metrics import corpus_cer
+from .models import ASR, TTS, ASRConfig, TTSConfig, count_params
+
+log = logging.getLogger("artoo.train")
+FPT = AUDIO.frames_per_token
+DIGIT0 = vocab.FIRST_LETTER
+
+
+# ----------------------------------------------------------------------------- data
+def framed(payload: list[int], rng: np.random.Generator) -> list[int]:
+    """Wrap a payload like an over-the-air segment (SOS, 3 header digits,
+    payload, 3 CRC digits, EOS). Header and CRC digits are random here: the
+    networks learn to carry any digit, whatever framing.py puts there."""
+    d = [int(x) for x in rng.integers(DIGIT0, DIGIT0 + 64, size=6)]
+    return [vocab.SOS, *d[:3], *payload, *d[3:], vocab.EOS]
+
+
+def receive_window(token_audio: np.ndarray, p: ch.ChannelParams, rng: np.random.Generator) -> np.ndarray:
+    """What the receiver's ASR sees: the full transmission through the channel,
+    cut where the preamble detector would put the first token (+-10 ms), RMS
+    normalised, as a log-mel."""
+    tx = assemble(token_audio)
+    rx = ch.apply_channel(tx, p, rng)
+    r = 1.0 + p.drift
+    start = int(round(message_offset() * r)) + int(rng.integers(-160, 161))
+    length = int(len(token_audio) * r) + int(rng.integers(0, int(FRAME.tail_s * AUDIO.sample_rate)))
+    win = rx[max(0, start) : max(0, start) + length]
+    return logmel(normalize_rms(win))
+
+
+class PSBatches(torch.utils.data.IterableDataset):
+    """Endless PS batches, built in a worker process (the numpy channel runs
+    while the main process does the model maths)."""
+
+    def __init__(self, msgs: list[list[int]], batch: int, seed: int, snr=(-8.0, 30.0)):
+        self.msgs, self.batch, self.seed, self.snr = msgs, batch, seed, snr
+
+    def __iter__(self):
+        torch.set_num_threads(1)
+        rng = np.random.default_rng(self.seed)
+        # Length buckets: a batch holds messages of similar length, so padding
+        # (and the TTS decoder's quadratic attention over it) stays small.
+        order = np.argsort([len(m) for m in self.msgs], kind="stable")
+        span = max(self.batch * 4, 1)
+        while True:
+            lo = int(rng.integers(0, max(1, len(order) - span)))
+            pick = order[lo + rng.integers(0, min(span, len(order)), size=self.batch)]
+            yield make_ps_batch([self.msgs[i] for i in pick], rng, self.snr)
+
+
+def pad_stack(arrs: list[np.ndarray], value: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    n = max(len(a) for a in arrs)
+    out = np.full((len(arrs), n) + arrs[0].shape[1:], value, dtype=np.float32 if arrs[0].dtype != np.int64 else np.int64)
+    for i, a in enumerate(arrs):
+        out[i, : len(a)] = a
+    return torch.from_numpy(out), torch.tensor([len(a) for a in arrs])
+
+
+def make_ps_batch(payloads: list[list[int]], rng: np.random.Generator, snr) -> dict:
+    seqs = [framed(p, rng) for p in payloads]
+    tokens, tok_len = pad_stack([np.array(s, np.int64) for s in seqs], vocab.PAD)
+    targets, rx = [], []
+    for s in seqs:
+        wav = synthesize(s)
+        targets.append(logmel(normalize_rms(wav))[: len(s) * FPT])
+        rx.append(receive_window(wav, ch.sample_channel(rng, snr), rng))
+    target, _ = pad_stack(targets)
+    ps_rx, ps_len = pad_stack(rx)
+    return {"tokens": tokens, "tok_len": tok_len, "ps_target": target, "ps_rx": ps_rx, "ps_len": ps_len}
+
+
+# ----------------------------------------------------------------------------- augment
+def mel_augment(m: torch.Tensor, lengths: torch.Tensor, snr_db: float | None, gen: torch.Generator, strong: bool) -> torch.Tensor:
+    """Differentiable mel-domain channel: noise at snr_db, SpecAugment, blur, shift."""
+    b, t, f = m.shape
+    if snr_db is not None:
+        p = torch.expm1(torch.clamp(m, min=0.0))
+        valid = (torch.arange(t)[None] < lengths[:, None]).float().unsqueeze(-1)
+        sig = (p * valid).sum((1, 2)) / (valid.sum((1, 2)) * f).clamp(min=1)
+        snr = torch.full((b,), float(snr_db)) + torch.rand(b, generator=gen) * 10.0
+        lvl = (sig / 10 ** (snr / 10)).view(b, 1, 1)
+        noise = lvl * torch.distributions.Exponential(1.0).sample((b, t, f))  # |gaussian|^2 per bin
+        m = torch.log1p(p + noise)
+    if strong:
+        k = torch.rand(b, 1, 1, generator=gen) * 0.25
+        blurred = F.pad(m.transpose(1, 2), (1, 1), mode="replicate")
+        blurred = (k * blurred[..., :-2].transpose(1, 2) + (1 - 2 * k) * m + k * blurred[..., 2:].transpose(1, 2))
+        m = blurred
+        shift = int(torch.randint(-2, 3, (1,), generator=gen))
+        m = torch.roll(m, shift, dims=1)
+    mask = torch.ones_like(m)
+    for i in range(b):
+        for _ in range(2 if strong else 1):
+            w = int(torch.randint(0, 5, (1,), generator=gen))
+            f0 = int(torch.randint(0, f - w + 1, (1,), generator=gen))
+            mask[i, :, f0 : f0 + w] = 0
+        w = int(torch.randint(0, 6, (1,), generator=gen))
+        t0 = int(torch.randint(0, max(1, int(lengths[i]) - w), (1,), generator=gen))
+        mask[i, t0 : t0 + w] = 0
+    return m * mask
+
+
+# ----------------------------------------------------------------------------- losses
+def ctc(asr: torch.nn.Module, mel: torch.Tensor, mel_len: torch.Tensor, tokens: torch.Tensor, tok_len: torch.Tensor) -> torch.Tensor:
+    logits = asr(mel, mel_len)
+    lp = F.log_softmax(logits, dim=-1).transpose(0, 1)
+    out_len = ASR.out_lengths(mel_len).clamp(max=lp.shape[0])
+    tgt = torch.cat([tokens[i, : tok_len[i]] for i in range(len(tok_len))])
+    return F.ctc_loss(lp, tgt, out_len, tok_len, blank=vocab.BLANK, zero_infinity=True)
+
+
+def masked_l1(a: torch.Tensor, b: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+    t = min(a.shape[1], b.shape[1])
+    valid = (torch.arange(t)[None] < lengths[:, None]).float().unsqueeze(-1)
+    return ((a[:, :t] - b[:, :t]).abs() * valid).sum() / (valid.sum() * a.shape[-1]).clamp(min=1)
+
+
+def regularisers(m: torch.Tensor, lengths: torch.Tensor) -> dict[str, torch.Tensor]:
+    valid = (torch.arange(m.shape[1])[None] < lengths[:, None]).float()
+    e = m.mean(-1)
+    n = valid.sum().clamp(min=1)
+    energy = ((F.relu(0.3 - e) + F.relu(e - 4.0)) * valid).sum() / n
+    smooth = ((m[:, 1:] - m[:, :-1]).abs().mean(-1) * valid[:, 1:]).sum() / n
+    band_from = int(0.7 * m.shape[-1])
+    band = (m[..., band_from:].clamp(min=0).mean(-1) * valid).sum() / n
+    return {"energy": energy, "smooth": smooth, "band": band}
+
+
+# ----------------------------------------------------------------------------- schedule
+def lr_lambda(warmup: int, total: int):
+    def f(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        prog = min(1.0, (step - warmup) / max(1, total - warmup))
+        return 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * prog))
+
+    return f
+
+
+def phase_of(step: int, total: int, p0: float, p1: float) -> tuple[int, float]:
+    """(phase, alpha) at a step."""
+    a, b = int(p0 * total), int(p1 * total)
+    if step < a:
+        return 0, 0.0
+    if step < b:
+        return 1, (step - a) / max(1, b - a)
+    return 2, 1.0
+
+
+# ----------------------------------------------------------------------------- validation
+@torch.no_grad()
+def greedy(asr: torch.nn.Module, mels: list[np.ndarray]) -> list[list[int]]:
+    out = []
+    for m in mels:
+        logits = asr(torch.from_numpy(m)[None])
+        out.append(vocab.ctc_greedy(logits[0].argmax(-1).tolist()))
+    return out
+
+
+@torch.no_grad()
+def tts_mels(tts: TTS, seqs: list[list[int]]) -> list[np.ndarray]:
+    out = []
+    for s in seqs:
+        mel, _, _ = tts(torch.tensor([s]))
+        out.append(mel[0].numpy())
+    return out
+
+
+@torch.no_grad()
+def validate(tts: TTS | None, asr: ASR, seqs: list[list[int]], fe: TorchFrontEnd, seed: int = 7) -> dict[str, float]:
+    """Quick CERs on the val split (framed sequences, corpus-level)."""
+    asr.eval()
+    res: dict[str, float] = {}
+    rng = np.random.default_rng(seed)
+    ps_wavs = [synthesize(s) for s in seqs]
+    conds = {"clean": ch.ChannelParams(), "5dB": ch.ChannelParams(snr_db=5.0, noise_kind="mixed"), "0dB": ch.ChannelParams(snr_db=0.0, noise_kind="mixed")}
+    for name, p in conds.items():
+        res[f"ps_wav_{name}"] = corpus_cer(seqs, greedy(asr, [receive_window(w, p, rng) for w in ps_wavs]))
+    if tts is not None:
+        tts.eval()
+        mels = tts_mels(tts, seqs)
+        res["tts_mel_clean"] = corpus_cer(seqs, greedy(asr, mels))
+        wavs = [ch.peak_normalize(fe.griffin_lim(torch.from_numpy(m)[None])[0].numpy()) for m in mels]
+        for name, p in conds.items():
+            res[f"tts_wav_{name}"] = corpus_cer(seqs, greedy(asr, [receive_window(w, p, rng) for w in wavs]))
+        tts.train()
+    asr.train()
+    return res
+
+
+# ----------------------------------------------------------------------------- main loop
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="artoo-train", description="Co-train the Artoo TTS transmitter and Conformer-CTC receiver (three-phase curriculum).")
+    p.add_argument("--steps", type=int, default=6000, help="total optimisation steps (default 6000, ~90 min on 2 CPU cores at batch 24)")
+    p.add_argument("--batch-size", type=int, default=24, help="messages per step (paper: 128 on a GPU)")
+    p.add_argument("--out", type=Path, default=Path("runs/artoo"), help="run directory for checkpoints and metrics.jsonl")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
+    p.add_argument("--lr-tts", type=float, default=5e-4, help="TTS AdamW lr (paper 5e-5 at 30k x 128; scaled up for short schedules)")
+    p.add_argument("--lr-asr", type=float, default=1e-3, help="ASR AdamW lr (paper 1e-4)")
+    p.add_argument("--warmup", type=int, default=500)
+    p.add_argument("--phase0", type=float, default=0.20, help="fraction of steps in phase 0")
+    p.add_argument("--phase1", type=float, default=0.45, help="fraction of steps at the end of phase 1")
+    p.add_argument("--tts-frac", type=float, default=0.5, help="fraction of each batch the TTS synthesises (the ASR sees all of it as PS audio)")
+    p.add_argument("--wav-frac", type=float, default=0.34, help="fraction of the TTS items sent through Griffin-Lim + waveform channel")
+    p.add_argument("--gl-iters-train", type=int, default=16, help="Griffin-Lim iterations inside training (deployment uses 32)")
+    p.add_argument("--ps-only", action="store_true", help="train only the ASR on PS audio (the 'PS + detached ASR' baseline)")
+    p.add_argument("--val-every", type=int, default=300)
+    p.add_argument("--val-size", type=int, default=32)
+    p.add_argument("--ckpt-every", type=int, default=100)
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
+    p.add_argument("--workers", type=int, default=1, help="data worker processes (0 = build batches inline)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def save(path: Path, state: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if args.steps < 1 or args.batch_size < 1:
+        print("artoo-train: --steps and --batch-size must be positive", file=sys.stderr)
+        return 2
+    if args.device == "cuda" and not torch.cuda.is_available():
+        print("artoo-train: --device cuda but CUDA is not available", file=sys.stderr)
+        return 2
+    if args.threads:
+        torch.set_num_threads(args.threads)
+
+    # DDP when launched by torchrun (WORLD_SIZE > 1); otherwise a plain process.
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    if world > 1:
+        torch.distributed.init_process_group("nccl" if args.device == "cuda" else "gloo")
+    dev = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if args.device == "cuda" else "cpu")
+    if dev.type == "cuda":
+        torch.cuda.set_device(dev)
+    main_proc = rank == 0
+
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(args.seed + rank)
+    corpus = build_corpus()
+    vrng = np.random.default_rng(99)
+    val_seqs = [framed(p, vrng) for p in corpus["val"][: args.val_size]]
+
+    tts = TTS(TTSConfig()).to(dev)
+    asr = ASR(ASRConfig()).to(dev)
+    opt_tts = torch.optim.AdamW(tts.parameters(), lr=args.lr_tts, weight_decay=1e-2)
+    opt_asr = torch.optim.AdamW(asr.parameters(), lr=args.lr_asr, weight_decay=1e-2)
+    sch_tts = torch.optim.lr_scheduler.LambdaLR(opt_tts, lr_lambda(args.warmup, args.steps))
+    sch_asr = torch.optim.lr_scheduler.LambdaLR(opt_asr, lr_lambda(args.warmup, args.steps))
+    step, best = 0, float("inf")
+    if args.resume and (out / "last.pt").exists():
+        st = torch.load(out / "last.pt", map_location=dev, weights_only=False)
+        tts.load_state_dict(st["tts"]); asr.load_state_dict(st["asr"])
+        opt_tts.load_state_dict(st["opt_tts"]); opt_asr.load_state_dict(st["opt_asr"])
+        sch_tts.load_state_dict(st["sch_tts"]); sch_asr.load_state_dict(st["sch_asr"])
+        step, best = st["step"], st.get("best", float("inf"))
+        torch.set_rng_state(st["torch_rng"])
+        log.info("resumed from %s at step %d", out / "last.pt", step)
+    tts_m, asr_m = tts, asr
+    if world > 1:
+        tts_m = torch.nn.parallel.DistributedDataParallel(tts, find_unused_parameters=True)
+        asr_m = torch.nn.parallel.DistributedDataParallel(asr, find_unused_parameters=True)
+    if main_proc:
+        log.info("TTS %d params, ASR %d params", count_params(tts), count_params(asr))
+
+    ds = PSBatches(corpus["train"], args.batch_size, seed=args.seed * 100_003 + step * 7 + rank)
+    loader = iter(torch.utils.data.DataLoader(ds, batch_size=None, num_workers=args.workers, persistent_workers=args.workers > 0))
+    fe = TorchFrontEnd(device="cpu")
+    rng = np.random.default_rng(args.seed * 31 + step + rank)
+    gen = torch.Generator().manual_seed(args.seed * 17 + step + rank)
+    metrics_f = open(out / "metrics.jsonl", "a") if main_proc else None
+    meta = {"tts_cfg": asdict(tts.cfg), "asr_cfg": asdict(asr.cfg), "audio_cfg": AUDIO.to_dict(), "frame_cfg": FRAME.to_dict(), "args": {k: str(v) for k, v in vars(args).items()}}
+
+    bar = None
+    if main_proc and not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=args.steps, initial=step, desc="artoo-train", dynamic_ncols=True)
+    t_start = time.time()
+    while step < args.steps:
+        phase, alpha = phase_of(step, args.steps, args.phase0, args.phase1)
+        if args.ps_only:
+            phase, alpha = 0, 0.0
+        b = next(loader)
+        tokens, tok_len = b["tokens"].to(dev), b["tok_len"].to(dev)
+        losses: dict[str, torch.Tensor] = {}
+        # The receiver always keeps learning PS audio through the waveform channel.
+        ps_mel = mel_augment(b["ps_rx"], b["ps_len"], None, gen, strong=False).to(dev)
+        losses["ctc_ps"] = (1.0 if phase < 2 else 0.25) * ctc(asr_m, ps_mel, b["ps_len"].to(dev), tokens, tok_len)
+        if not args.ps_only:
+            # The TTS (the expensive half: its decoder runs at frame rate) sees
+            # the first --tts-frac of the batch; the ASR sees all of it.
+            nt = max(1, int(round(args.tts_frac * len(tok_len))))
+            tokens, tok_len = tokens[:nt], tok_len[:nt]
+            b["ps_target"] = b["ps_target"][:nt]
+            tokens = tokens[:, : int(tok_len.max())]
+            dur = (tokens != vocab.PAD).long() * FPT
+            mel, fpad, log_dur = tts_m(tokens, durations=dur)
+            mel_len = tok_len * FPT
+            tgt_logdur = torch.log1p(dur.float())
+            tok_mask = (tokens != vocab.PAD).float()
+            losses["dur"] = 0.1 * (((log_dur - tgt_logdur) ** 2) * tok_mask).sum() / tok_mask.sum()
+            w_mel = 1.0 if phase == 0 else max(1.0 - alpha, 0.1) if phase == 1 else 0.0
+            if w_mel > 0:
+                losses["mel"] = w_mel * masked_l1(mel, b["ps_target"].to(dev), mel_len)
+            if phase >= 1:
+                # Gradient into the TTS scaled by alpha, full gradient into the ASR.
+                mel_a = alpha * mel + (1.0 - alpha) * mel.detach()
+                snr_lo = 30.0 - 35.0 * (alpha if phase == 1 else 1.0)
+                m_aug = mel_augment(mel_a.cpu() if dev.type != "cpu" else mel_a, mel_len.cpu(), snr_lo if rng.random() < 0.8 else None, gen, strong=True).to(dev)
+                losses["ctc_tts_mel"] = ctc(asr_m, m_aug, mel_len, tokens, tok_len)
+                nw = max(1, int(round(args.wav_frac * len(tok_len))))
+                sub = mel_a[:nw]
+                with torch.no_grad():
+                    gl = fe.griffin_lim(sub.detach().float().cpu(), n_iter=args.gl_iters_train)
+                rx_mels, ste_ok = [], []
+                for i in range(nw):
+                    n = int(mel_len[i])
+                    wav = ch.peak_normalize(gl[i, : (n - 1) * AUDIO.hop].numpy())
+                    p = ch.sample_channel(rng, (-8.0, 30.0))
+                    rx_mels.append(receive_window(wav, p, rng))
+                    ste_ok.append(abs(p.drift) < 1e-9)
+                rx_t, rx_len = pad_stack(rx_mels)
+                rx_t = rx_t.to(dev)
+                t_common = min(rx_t.shape[1], sub.shape[1])
+                ste_mask = torch.tensor(ste_ok, dtype=torch.float32, device=dev).view(-1, 1, 1)
+                frame_ok = (torch.arange(t_common, device=dev)[None] < torch.minimum(rx_len.to(dev), mel_len[:nw])[:, None]).float().unsqueeze(-1)
+                g = sub[:, :t_common] * ste_mask * frame_ok
+                head = g + (rx_t[:, :t_common] - g).detach()
+                wav_in = torch.cat([head, rx_t[:, t_common:]], dim=1)
+                wav_in = mel_augment(wav_in.cpu() if dev.type != "cpu" else wav_in, rx_len, None, gen, strong=False).to(dev)
+                losses["ctc_tts_wav"] = ctc(asr_m, wav_in, rx_len.to(dev), tokens[:nw], tok_len[:nw])
+                if phase == 2:
+                    with torch.no_grad():
+                        rt_target = fe.logmel(gl).to(dev)
+                    losses["rt"] = 0.2 * masked_l1(sub, rt_target, mel_len[:nw])
+                    reg = regularisers(mel, mel_len)
+                    losses["reg"] = 0.1 * reg["energy"] + 0.01 * reg["smooth"] + 0.1 * reg["band"]
+        total = sum(losses.values())
+        opt_asr.zero_grad(set_to_none=True)
+        opt_tts.zero_grad(set_to_none=True)
+        total.backward()
+        torch.nn.utils.clip_grad_norm_(asr.parameters(), 1.0)
+        opt_asr.step(); sch_asr.step()
+        if not args.ps_only:
+            torch.nn.utils.clip_grad_norm_(tts.parameters(), 1.0)
+            opt_tts.step()
+        sch_tts.step()
+        step += 1
+        if bar:
+            bar.update(1)
+            bar.set_postfix(ph=phase, loss=f"{float(total):.3f}")
+        if main_proc:
+            rec = {"step": step, "phase": phase, "alpha": round(alpha, 4), "t": round(time.time() - t_start, 1), **{k: round(float(v.detach()), 5) for k, v in losses.items()}}
+            if step % args.val_every == 0 or step == args.steps:
+                val = validate(None if args.ps_only else tts, asr, val_seqs, fe)
+                rec["val"] = {k: round(v, 4) for k, v in val.items()}
+                score = val["ps_wav_5dB"] if args.ps_only else (val["tts_wav_clean"] + val["tts_wav_5dB"] + val["tts_wav_0dB"]) / 3
+                # Only phase-2 checkpoints compete for best (earlier ones lean on the PS anchor).
+                if (phase == 2 or args.ps_only) and score < best:
+                    best = score
+                    save(out / "best.pt", {"step": step, "tts": tts.state_dict(), "asr": asr.state_dict(), "val": val, **meta})
+                log.info("step %d val %s", step, json.dumps(rec["val"]))
+            metrics_f.write(json.dumps(rec) + "\n")
+            metrics_f.flush()
+            if step % args.ckpt_every == 0 or step == args.steps:
+                save(out / "last.pt", {"step": step, "best": best, "tts": tts.state_dict(), "asr": asr.state_dict(), "opt_tts": opt_tts.state_dict(), "opt_asr": opt_asr.state_dict(), "sch_tts": sch_tts.state_dict(), "sch_asr": sch_asr.state_dict(), "torch_rng": torch.get_rng_state(), **meta})
+    if bar:
+        bar.close()
+    if main_proc and not (out / "best.pt").exists():
+        st = torch.load(out / "last.pt", weights_only=False)
+        save(out / "best.pt", {"step": st["step"], "tts": st["tts"], "asr": st["asr"], "val": {}, **meta})
+    if world > 1:
+        torch.distributed.destroy_process_group()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
