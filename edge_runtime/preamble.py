@@ -46,3 +46,267 @@ def assemble(token_audio: np.ndarray, frame: FrameConfig = FRAME, cfg: AudioConf
     guard = np.zeros(int(round(frame.guard_s * sr)), np.float32)
     tail = np.zeros(int(round(frame.tail_s * sr)), np.float32)
     return np.concatenate([lead, chirp(frame, cfg), guard, np.asarray(token_audio, np.float32), tail])
+
+
+# --------------------------------------------------------------------------
+# Detector
+#
+# Normalised matched filter on the analytic (complex) signal, numpy only:
+#   y      = w * x         fixed linear-phase FIR: band-pass 500-3800 Hz with a
+#                          +3 dB/octave tilt, so brown/pink noise, hum and
+#                          rumble outside the chirp band carry no weight;
+#   z      = analytic y decimated 2x (the positive-frequency half of the
+#            block's FFT, so it costs one half-length inverse FFT);
+#   b_k    = the same for w * chirp(drift_k), a bank over +-max_drift;
+#   s_k[l] = |sum_n z[l+n] conj(b_k[n])| / sqrt(sum_n |z[l+n]|^2 * sum_n |b_k[n]|^2)
+# which lies in [0, 1] (Cauchy-Schwarz) and is independent of level. The
+# envelope (|.|) makes the score insensitive to carrier phase, which residual
+# drift and reverberation rotate. Computed block-wise (overlap-save, 16384-
+# sample blocks, templates in complex64); detections are maxima of max_k s_k
+# that reach the threshold and are the largest within +-min_spacing_s; the
+# peak lag is refined by a parabola (sub-sample), the drift by a parabola
+# through the bank (9 templates, 0.5 % apart for the default +-2 %).
+#
+# Default threshold 0.3: real noise recordings (12 files, 222 s: boat, city,
+# cafe, train, wind, dishes, bike, engine, crowd, rain, typing) never exceed
+# ~0.22 and PS token audio ~0.19, while a chirp scores ~0.95 at 0 dB mixed
+# noise, ~0.75 under RT60 0.4 s reverb at 0 dB direct-to-reverberant ratio,
+# and stays above 0.3 down to about -15 dB SNR.
+# --------------------------------------------------------------------------
+from dataclasses import dataclass  # noqa: E402
+
+DEFAULT_THRESHOLD = 0.3
+DRIFT_STEPS = 9             # templates spread evenly over +-max_drift
+FIR_TAPS = 255
+BAND_HZ = (500.0, 3800.0)
+TILT_DB_PER_OCT = 3.0
+DECIM = 2
+MIN_SPACING_S = 0.5
+DEFAULT_BLOCK = 16_384
+_EDGE = 16                  # decimated samples of slack at block edges
+_CELL = 32                  # peak-picking cell (decimated lags)
+
+
+@dataclass(frozen=True)
+class Detection:
+    """A preamble found in the received stream.
+
+    token_start: sample index (in the scanned stream) of the first token, i.e.
+        chirp start + (chirp + guard) * (1 + drift).
+    chirp_start: sample index where the chirp starts.
+    drift: estimated clock drift (the receiver's clock runs 1 + drift times
+        the transmitter's; chirp(drift=...) convention).
+    score: normalised matched-filter score in [0, 1].
+    """
+
+    token_start: int
+    chirp_start: int
+    drift: float
+    score: float
+
+
+@lru_cache(maxsize=4)
+def _fir(cfg: AudioConfig) -> np.ndarray:
+    """Linear-phase band-pass FIR (frequency sampling + Blackman window)."""
+    n_design = 4096
+    f = np.fft.rfftfreq(n_design, 1.0 / cfg.sample_rate)
+    lo, hi = BAND_HZ
+    gain = (np.maximum(f, lo) / lo) ** (TILT_DB_PER_OCT / (20 * np.log10(2)))
+    mag = np.where((f >= lo) & (f <= hi), gain, 0.0)
+    h = np.fft.irfft(mag, n_design)
+    h = np.roll(h, FIR_TAPS // 2)[:FIR_TAPS] * np.blackman(FIR_TAPS)
+    h /= np.sqrt(np.sum(h**2))
+    h.setflags(write=False)
+    return h
+
+
+@dataclass(frozen=True)
+class _Bank:
+    block: int
+    bins: slice          # rfft bins that form the decimated baseband
+    wf: np.ndarray       # FIR response on those bins
+    bf: np.ndarray       # (K, Nd) conj spectra of the decimated templates (complex64)
+    norms: np.ndarray    # (K,) |b_k|
+    win: int             # energy window (decimated samples)
+    left: int            # first valid decimated lag in a block
+    drifts: np.ndarray   # (K,)
+
+
+@lru_cache(maxsize=8)
+def _bank(frame: FrameConfig, cfg: AudioConfig, block: int) -> _Bank:
+    w = _fir(cfg)
+    m = len(w)
+    nd = block // DECIM
+    fc = 0.5 * (BAND_HZ[0] + BAND_HZ[1])
+    b0 = int(round(fc * block / cfg.sample_rate)) - nd // 2
+    b0 = min(max(b0, 0), block // 2 + 1 - nd)
+    bins = slice(b0, b0 + nd)
+    wf = np.fft.rfft(w, block)[bins]
+    drifts = np.linspace(-frame.max_drift, frame.max_drift, DRIFT_STEPS)
+    n_max = max(int(round(frame.preamble_s * (1 + d) * cfg.sample_rate)) for d in drifts)
+    win = -(-(n_max + m - 1) // DECIM) + 2
+    bfs, norms = [], []
+    for d in drifts:
+        c = np.asarray(chirp.__wrapped__(frame, cfg, float(d)), np.float64)
+        b = np.fft.ifft(np.fft.rfft(c, block)[bins] * wf)
+        b[win:] = 0.0                       # exact finite support => score <= 1
+        bfs.append(np.conj(np.fft.fft(b)))
+        norms.append(np.sqrt(np.sum(np.abs(b) ** 2)))
+    left = -(-(m - 1) // DECIM) + _EDGE
+    return _Bank(block, bins, wf, np.stack(bfs).astype(np.complex64), np.array(norms), win, left, drifts)
+
+
+class PreambleScanner:
+    """Streaming preamble detector.
+
+    ``push(chunk)`` feeds samples (any length) and returns the detections that
+    became final, positions counted from the first sample ever pushed. A
+    detection is final once ``min_spacing_s`` of scores beyond it exist, i.e.
+    it comes out at most one block (~1 s) + 0.5 s after the chirp. ``flush()``
+    ends the stream and returns the rest. Memory is one block of samples plus
+    a few candidates; blocks overlap by one template, so every chirp is scored
+    exactly once. find_preambles() on the whole stream gives the same result.
+    """
+
+    def __init__(self, threshold: float = DEFAULT_THRESHOLD, frame: FrameConfig = FRAME,
+                 cfg: AudioConfig = AUDIO, block: int = DEFAULT_BLOCK,
+                 min_spacing_s: float = MIN_SPACING_S) -> None:
+        self.threshold = float(threshold)
+        self.frame, self.cfg = frame, cfg
+        block = int(block)
+        if block % DECIM or block < 8192:
+            raise ValueError(f"block must be a multiple of {DECIM} and >= 8192")
+        self._bk = bk = _bank(frame, cfg, block)
+        nd = block // DECIM
+        n_lags = nd - _EDGE - bk.win - bk.left + 1   # decimated lags per block
+        self._n_lags = (n_lags // _CELL) * _CELL
+        self._hop = self._n_lags * DECIM
+        # Peak picking works on cells of _CELL decimated lags (4 ms): a cell is
+        # a detection if its maximum reaches the threshold and beats every cell
+        # within +-min_spacing_s (ties: the earlier one wins).
+        self._k = max(1, int(round(min_spacing_s * cfg.sample_rate / (_CELL * DECIM))))
+        self._after = (frame.preamble_s + frame.guard_s) * cfg.sample_rate
+        # The buffer starts with virtual zeros so a chirp at sample 0 is found;
+        # lag 0 (the first scored chirp start) is then absolute sample 0.
+        self._buf = np.zeros(bk.left * DECIM, np.float64)
+        self._cmax = np.zeros(0)         # cell maxima, cells _c0 .. _c0+len-1
+        self._c0 = 0
+        self._n_cells = 0                # cells scored so far
+        self._decided = 0                # cells < this are decided
+        self._info: dict[int, tuple[int, float, np.ndarray]] = {}  # cell -> (pos, score, per-template)
+        self._done = False
+
+    # -- core ---------------------------------------------------------------
+    def _score_block(self, blk: np.ndarray, n_lags: int) -> None:
+        """Score one block; n_lags decimated lags from the current cell on."""
+        bk = self._bk
+        xf = np.fft.rfft(blk)[bk.bins] * bk.wf
+        p = np.abs(np.fft.ifft(xf)) ** 2
+        c = np.abs(np.fft.ifft(xf.astype(np.complex64)[None, :] * bk.bf, axis=1))
+        e = np.concatenate(([0.0], np.cumsum(p)))
+        l0 = bk.left
+        en = e[l0 + bk.win : l0 + bk.win + n_lags] - e[l0 : l0 + n_lags]
+        # Energy floor relative to the block (float32 rounding of the
+        # correlation must not turn digital silence into a perfect match).
+        floor = 1e-6 * e[-1] * bk.win / len(p) + 1e-15
+        den = np.sqrt(np.maximum(en, 0.0) + floor)
+        s = c[:, l0 : l0 + n_lags] / (bk.norms[:, None] * den[None, :])
+        best = s.max(axis=0)
+        n_cells = -(-n_lags // _CELL)
+        padded = np.full(n_cells * _CELL, -1.0)
+        padded[:n_lags] = best
+        cells = padded.reshape(n_cells, _CELL)
+        arg = cells.argmax(axis=1)
+        cm = cells[np.arange(n_cells), arg]
+        first = self._n_cells
+        hits = np.flatnonzero(cm >= self.threshold)
+        if hits.size:
+            # necessary condition inside this block: beat cells within +-k
+            k = self._k
+            ext = np.concatenate((np.full(k, -np.inf), cm, np.full(k, -np.inf)))
+            for j in hits:
+                left, right = ext[j : j + k], ext[j + k + 1 : j + 2 * k + 1]
+                if cm[j] <= left.max() or cm[j] < right.max():
+                    continue
+                i = int(j * _CELL + arg[j])
+                frac = 0.0
+                if 0 < i < n_lags - 1:
+                    a, b_, c_ = best[i - 1], best[i], best[i + 1]
+                    d2 = a - 2 * b_ + c_
+                    if d2 < 0:
+                        frac = float(np.clip(0.5 * (a - c_) / d2, -0.5, 0.5))
+                ks = s[:, max(0, i - 8) : i + 9].max(axis=1)
+                pos = int(round((first * _CELL + i + frac) * DECIM))
+                self._info[first + int(j)] = (pos, float(min(best[i], 1.0)), ks)
+        self._cmax = np.concatenate((self._cmax, cm))
+        self._n_cells += n_cells
+
+    def _finalize(self, final_all: bool = False) -> list[Detection]:
+        """Decide every cell whose +-k neighbourhood is scored."""
+        k = self._k
+        upto = self._n_cells if final_all else self._n_cells - k
+        out: list[Detection] = []
+        for j in sorted(c for c in self._info if c < upto):
+            pos, sc, ks = self._info.pop(j)
+            lo, hi = max(j - k, self._c0), min(j + k + 1, self._n_cells)
+            win = self._cmax[lo - self._c0 : hi - self._c0]
+            rel = j - lo
+            if win[rel] >= win.max() and int(np.argmax(win >= win[rel])) == rel:
+                out.append(self._detection(pos, sc, ks))
+        self._decided = max(self._decided, upto)
+        # keep k cells before the first undecided cell
+        drop = max(0, self._decided - k) - self._c0
+        if drop > 0:
+            self._cmax = self._cmax[drop:]
+            self._c0 += drop
+        return out
+
+    def _detection(self, p: int, sc: float, ks: np.ndarray) -> Detection:
+        d = self._bk.drifts
+        k = int(np.argmax(ks))
+        drift = float(d[k])
+        if 0 < k < len(d) - 1:
+            a, b, c = ks[k - 1], ks[k], ks[k + 1]
+            den = a - 2 * b + c
+            if den < 0:
+                drift += float(np.clip(0.5 * (a - c) / den, -0.5, 0.5)) * float(d[1] - d[0])
+        tok = p + int(round(self._after * (1.0 + drift)))
+        return Detection(token_start=tok, chirp_start=p, drift=drift, score=sc)
+
+    # -- public -------------------------------------------------------------
+    def push(self, chunk: np.ndarray) -> list[Detection]:
+        if self._done:
+            raise RuntimeError("scanner was flushed")
+        x = np.asarray(chunk, np.float64).reshape(-1)
+        if x.size:
+            self._buf = np.concatenate((self._buf, x))
+        block = self._bk.block
+        while len(self._buf) >= block:
+            self._score_block(self._buf[:block], self._n_lags)
+            self._buf = self._buf[self._hop :]
+        return self._finalize()
+
+    def flush(self) -> list[Detection]:
+        """End of stream: score what is left and decide every candidate."""
+        out: list[Detection] = []
+        if not self._done:
+            bk = self._bk
+            # The stream is taken to continue with silence, so a chirp that
+            # ends exactly at the last sample is still scored in full.
+            out += self.push(np.zeros(bk.win * DECIM))
+            n_real = len(self._buf)
+            n_lags = min(self._n_lags, (n_real // DECIM) - bk.win - bk.left + 1)
+            if n_lags > 0:
+                blk = np.zeros(bk.block)
+                blk[:n_real] = self._buf
+                self._score_block(blk, n_lags)
+            self._done = True
+            self._buf = np.zeros(0)
+        return out + self._finalize(final_all=True)
+
+
+def find_preambles(wav: np.ndarray, threshold: float = DEFAULT_THRESHOLD, frame: FrameConfig = FRAME,
+                   cfg: AudioConfig = AUDIO) -> list[Detection]:
+    """All preambles in a recording (batch form of :class:`PreambleScanner`)."""
+    sc = PreambleScanner(threshold=threshold, frame=frame, cfg=cfg)
+    return sc.push(wav) + sc.flush()
