@@ -1,0 +1,340 @@
+"""artoo-rx: listen for Artoo messages and print one line per message.
+
+    artoo-rx                              default microphone, plain text lines
+    artoo-rx --device usb --json          JSON lines (text, tokens, valid, start_s,
+                                          end_s, confidence, snr_db, segments, msg_id)
+    artoo-rx --input rec.wav              decode a recording (any rate/channels)
+    artoo-rx --exec /usr/local/bin/robot-command
+                                          run a command per valid message, the
+                                          message JSON on its standard input
+
+Runs until Ctrl-C / SIGTERM (clean exit 0) or the end of --input. Messages
+that fail their CRC are hidden unless --show-invalid (plain lines are then
+prefixed "[INVALID] "). A lost input device is reopened with exponential
+backoff (0.5 s .. 10 s); input overflows are logged and counted, never fatal.
+Exit status 2: bad usage or input (missing/corrupt WAV, unknown device,
+missing models).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from . import audio_io
+from .cli_common import (ArgumentParser, add_common_args, load_bundle, one_line, run_main,
+                         setup_logging)
+from .config import AUDIO
+
+PROG = "artoo-rx"
+log = logging.getLogger(PROG)
+
+SR = AUDIO.sample_rate
+CHUNK_S = 0.1
+RING_S = 10.0
+STALL_S = 5.0              # no samples for this long: the device is gone
+BACKOFF_MIN_S, BACKOFF_MAX_S = 0.5, 10.0
+STABLE_S = 10.0            # a stream that delivered this long resets the backoff
+MAX_HOOKS = 8
+
+
+def parse_gain(s: str) -> float:
+    """--input-gain: a linear factor ("1.0" = unchanged, as in deploy/artoo.toml)
+    or decibels with a dB suffix ("6dB", "-3 dB")."""
+    t = str(s).strip().lower().replace(" ", "")
+    try:
+        g = 10.0 ** (float(t[:-2]) / 20.0) if t.endswith("db") else float(t)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--input-gain must be a factor (e.g. 2.0) or decibels (e.g. 6dB), got {s!r}") from None
+    if not (g > 0 and np.isfinite(g)):
+        raise argparse.ArgumentTypeError(f"--input-gain must be > 0, got {s!r}")
+    return g
+
+
+def build_parser() -> ArgumentParser:
+    p = ArgumentParser(prog=PROG, description="Receive messages over the Artoo acoustic link.",
+                       epilog=__doc__.split("\n", 1)[1],
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--device", metavar="NAME",
+                     help="input device: case-insensitive substring of its name, or its index")
+    src.add_argument("--input", metavar="FILE.wav", help="decode an audio file instead of listening")
+    p.add_argument("--json", action="store_true", help="one JSON object per line")
+    p.add_argument("--show-invalid", action="store_true",
+                   help="also print detections that failed their CRC (valid: false)")
+    p.add_argument("--exec", metavar="CMD", dest="exec_cmd",
+                   help="shell command run for every valid message, message JSON on stdin")
+    p.add_argument("--input-gain", type=parse_gain, default=1.0, metavar="GAIN",
+                   help="gain applied to the input: factor (1.0 = unchanged) or e.g. '6dB'")
+    add_common_args(p)
+    return p
+
+
+# ---------------------------------------------------------------------------- output
+class Output:
+    """Prints messages and runs the --exec hook without blocking the loop."""
+
+    def __init__(self, as_json: bool, show_invalid: bool, exec_cmd: str | None) -> None:
+        self.as_json, self.show_invalid, self.exec_cmd = as_json, show_invalid, exec_cmd
+        self.hooks: list[subprocess.Popen] = []
+        self.printed = 0
+        self.broken = False
+
+    def emit(self, msgs: list) -> None:
+        for m in msgs:
+            if m.valid:
+                log.info("message %s: %r (%.2f-%.2f s, confidence %.2f, SNR %s dB)",
+                         m.msg_id, m.text, m.start_s, m.end_s, m.confidence,
+                         "?" if m.snr_db is None else f"{m.snr_db:.1f}")
+            else:
+                log.info("invalid detection at %.2f s: %r", m.start_s, m.text)
+            if m.valid or self.show_invalid:
+                line = m.to_json() if self.as_json else (m.text if m.valid else f"[INVALID] {m.text}")
+                self._print(line)
+            if m.valid and self.exec_cmd:
+                self._run_hook(m)
+
+    def _print(self, line: str) -> None:
+        if self.broken:
+            return
+        try:
+            sys.stdout.write(line + "\n")
+            sys.stdout.flush()
+            self.printed += 1
+        except BrokenPipeError:
+            self.broken = True
+            log.warning("standard output closed; not printing further messages")
+            try:
+                sys.stdout = open(os.devnull, "w")
+            except OSError:
+                pass
+
+    def _run_hook(self, m: Any) -> None:
+        self.reap()
+        if len(self.hooks) >= MAX_HOOKS:
+            log.warning("--exec: %d commands still running; skipping message %r",
+                        len(self.hooks), m.text)
+            return
+        env = dict(os.environ, ARTOO_TEXT=m.text, ARTOO_MSG_ID=str(m.msg_id))
+        try:
+            proc = subprocess.Popen(self.exec_cmd, shell=True, stdin=subprocess.PIPE, env=env)
+        except OSError as e:
+            log.warning("--exec: cannot run %r: %s", self.exec_cmd, e)
+            return
+        try:
+            assert proc.stdin is not None
+            proc.stdin.write((m.to_json() + "\n").encode("utf-8"))
+            proc.stdin.close()
+        except OSError:  # the command did not read its stdin: fine
+            pass
+        self.hooks.append(proc)
+
+    def reap(self) -> None:
+        still = []
+        for proc in self.hooks:
+            rc = proc.poll()
+            if rc is None:
+                still.append(proc)
+            elif rc != 0:
+                log.warning("--exec command exited with status %d", rc)
+        self.hooks = still
+
+    def close(self, wait_s: float = 0.5) -> None:
+        deadline = time.monotonic() + wait_s
+        while self.hooks and time.monotonic() < deadline:
+            self.reap()
+            time.sleep(0.02)
+        self.reap()
+        if self.hooks:
+            log.info("%d --exec command(s) still running at exit", len(self.hooks))
+
+
+# ---------------------------------------------------------------------------- signals
+class StopFlag:
+    """SIGINT/SIGTERM set the flag (the loop ends within one chunk); a second
+    signal interrupts at once."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self._old: dict[int, Any] = {}
+
+    def _handler(self, signum, frame) -> None:
+        if self.event.is_set():
+            raise KeyboardInterrupt
+        log.info("signal %d: stopping", signum)
+        self.event.set()
+
+    def __enter__(self) -> "StopFlag":
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+    def is_set(self) -> bool:
+        return self.event.is_set()
+
+    def wait(self, timeout: float) -> bool:
+        return self.event.wait(timeout)
+
+
+# ---------------------------------------------------------------------------- sources
+def run_file(wav: np.ndarray, rx: Any, out: Output, stop: StopFlag, gain: float) -> None:
+    if gain != 1.0:
+        wav = wav * np.float32(gain)
+    step = int(CHUNK_S * SR)
+    for i in range(0, len(wav), step):
+        if stop.is_set():
+            break
+        out.emit(rx.feed(wav[i : i + step]))
+        out.reap()
+    out.emit(rx.flush())
+
+
+def _close_quietly(stream: Any) -> None:
+    """Abort and close a stream in a helper thread: on a vanished USB device
+    PortAudio calls can hang, and the loop must stay responsive."""
+    def work() -> None:
+        for name in ("abort", "close"):
+            try:
+                getattr(stream, name)()
+            except Exception as e:  # noqa: BLE001 - anything PortAudio throws
+                log.debug("stream.%s: %s", name, e)
+    t = threading.Thread(target=work, daemon=True)
+    t.start()
+    t.join(timeout=0.5)
+
+
+def run_live(device: str | None, rx: Any, out: Output, stop: StopFlag, gain: float,
+             open_stream: Any = None) -> None:
+    """Capture until stopped. ``open_stream(device, ring)`` (tests) returns a
+    started-able stream; default audio_io.open_input_stream."""
+    if open_stream is None:
+        def open_stream(dev, ring):
+            idx = audio_io.find_device(dev, kind="input") if dev else None
+            return audio_io.open_input_stream(idx, SR, blocksize=int(CHUNK_S * SR), ring=ring)
+    ring = audio_io.RingBuffer(int(RING_S * SR))
+    step = int(CHUNK_S * SR)
+    stream = None
+    backoff = BACKOFF_MIN_S
+    lost_at: float | None = None
+    opened_at = last_data = 0.0
+    seen = {"dropped": 0, "input_overflows": 0}
+    while not stop.is_set():
+        if stream is None:
+            try:
+                ring.clear()
+                stream = open_stream(device, ring)
+                stream.start()
+            except Exception as e:  # AudioIOError, PortAudioError, ...
+                if stream is not None:
+                    _close_quietly(stream)
+                    stream = None
+                log.warning("cannot open the input device (%s); retrying in %.1f s",
+                            one_line(e), backoff)
+                stop.wait(backoff)
+                backoff = min(backoff * 2.0, BACKOFF_MAX_S)
+                continue
+            now = time.monotonic()
+            opened_at = last_data = now
+            if lost_at is not None:
+                log.warning("input device back after %.1f s", now - lost_at)
+                out.emit(rx.skip(int((now - lost_at) * SR), overflow=False))
+                lost_at = None
+            else:
+                log.info("listening (device %s)", device or "default")
+        ring.wait(step, timeout=CHUNK_S * 2)
+        chunk = ring.read_available()
+        now = time.monotonic()
+        dropped, in_ovf = ring.dropped, ring.input_overflows
+        if in_ovf != seen["input_overflows"]:
+            n = in_ovf - seen["input_overflows"]
+            rx.stats["overflows"] += n
+            log.warning("input overflow reported by the device (%d, %d in total)", n, in_ovf)
+            seen["input_overflows"] = in_ovf
+        if dropped != seen["dropped"]:
+            n = dropped - seen["dropped"]
+            seen["dropped"] = dropped
+            log.warning("decoding fell behind: %.2f s of input dropped", n / SR)
+            out.emit(rx.skip(n))
+        if chunk.size:
+            last_data = now
+            if gain != 1.0:
+                chunk = chunk * np.float32(gain)
+            out.emit(rx.feed(chunk))
+            if now - opened_at > STABLE_S:
+                backoff = BACKOFF_MIN_S
+        out.reap()
+        active = True
+        try:
+            active = bool(stream.active)
+        except Exception:  # noqa: BLE001
+            active = False
+        if not active or now - last_data > STALL_S:
+            why = "stream stopped" if not active else f"no audio for {now - last_data:.1f} s"
+            log.warning("input device lost (%s); reopening", why)
+            _close_quietly(stream)
+            stream = None
+            lost_at = last_data
+            out.emit(rx.flush())
+            stop.wait(backoff)
+            backoff = min(backoff * 2.0, BACKOFF_MAX_S)
+    if stream is not None:
+        _close_quietly(stream)
+    rest = ring.read_available()
+    if rest.size:
+        out.emit(rx.feed(rest * np.float32(gain)))
+    out.emit(rx.flush())
+
+
+# ---------------------------------------------------------------------------- main
+def _main(argv: list[str] | None) -> int:
+    p = build_parser()
+    a = p.parse_args(argv)
+    setup_logging(PROG, a.verbose)
+    if a.list_devices:
+        print(audio_io.format_device_list("input"))
+        return 0
+    if a.threads < 1:
+        p.error("--threads must be >= 1")
+    wav = None
+    if a.input is not None:
+        wav = audio_io.load_wav(a.input, SR)     # bad file: exit 2 before loading models
+        log.info("%s: %.2f s of audio", a.input, len(wav) / SR)
+    elif a.device:
+        audio_io.find_device(a.device, kind="input")   # unknown device: exit 2
+    from .receiver import Receiver
+
+    rx = Receiver(bundle=load_bundle(a.models, a.threads))
+    out = Output(a.json, a.show_invalid, a.exec_cmd)
+    with StopFlag() as stop:
+        try:
+            if wav is not None:
+                run_file(wav, rx, out, stop, a.input_gain)
+            else:
+                run_live(a.device, rx, out, stop, a.input_gain)
+        finally:
+            out.close()
+            log.info("stats: %s", json.dumps(rx.stats))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_main(PROG, _main, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,152 @@
+"""artoo-tx: send text over the air (or into a WAV file).
+
+    artoo-tx "<STOP> go"                  play one message on the default speaker
+    artoo-tx hello "<LEFT> 90"            two messages, --gap seconds apart
+    echo "<STOP> go" | artoo-tx -         one message per line of standard input
+    artoo-tx --out m.wav "<STOP> go"      write 16 kHz PCM16 instead of playing
+
+Text rule: `<CMD>` tokens (e.g. <STOP>, <LEFT>) are matched case-insensitively,
+letters are case-folded, accents are stripped (é -> e), whitespace runs become
+one space; any other character outside the vocabulary is an error that names
+it. Exit status: 0 sent, 2 bad usage or input (nothing is sent when a
+command-line message is bad; with `-` a bad line is reported and skipped).
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from typing import Iterator
+
+import numpy as np
+
+from . import audio_io
+from .cli_common import (ArgumentParser, CliError, add_common_args, load_bundle, one_line,
+                         positive_float, run_main, setup_logging)
+from .config import AUDIO
+from .vocab import VocabError
+
+PROG = "artoo-tx"
+log = logging.getLogger(PROG)
+
+
+def build_parser() -> ArgumentParser:
+    p = ArgumentParser(prog=PROG, description="Send text messages over the Artoo acoustic link.",
+                       epilog=__doc__.split("\n", 1)[1],
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("text", nargs="*", metavar="TEXT",
+                   help="message(s) to send; '-' reads one message per line from stdin")
+    p.add_argument("--gap", type=positive_float("--gap", 0.0, 600.0), default=0.5,
+                   metavar="SECONDS", help="silence between messages (default 0.5)")
+    p.add_argument("--device", metavar="NAME",
+                   help="output device: case-insensitive substring of its name, or its index")
+    p.add_argument("--out", metavar="FILE.wav",
+                   help="write all messages (16 kHz PCM16) to this file instead of playing")
+    p.add_argument("--volume", type=positive_float("--volume", 0.0, 1.0), default=1.0,
+                   metavar="0..1", help="scale of the generated waveform, whose peaks are at 0.9 "
+                                        "(default 1.0 = as generated)")
+    p.add_argument("--gl-iters", type=int, default=AUDIO.gl_iters, metavar="N",
+                   help=f"Griffin-Lim iterations (default {AUDIO.gl_iters})")
+    add_common_args(p)
+    return p
+
+
+RULE = ("allowed: letters a-z (case and accents are folded), digits, space, "
+        "punctuation .,!?-:;'\"()/@#_+ and <CMD> tokens such as <STOP>")
+
+
+def _encode(text: str) -> list[int]:
+    from .transmitter import Transmitter
+
+    try:
+        return Transmitter.encode(text)
+    except VocabError as e:
+        raise CliError(f"{e} ({RULE})") from e
+    except ValueError as e:
+        raise CliError(str(e)) from e
+
+
+def _messages(texts: list[str]) -> Iterator[tuple[str, str]]:
+    """(label, text) in command-line order; '-' expands to the lines of stdin,
+    read as they arrive (a socket connection may stay open)."""
+    for i, t in enumerate(texts):
+        if t != "-":
+            yield f"message {i + 1}", t
+            continue
+        for n, line in enumerate(sys.stdin, 1):
+            line = line.rstrip("\r\n")
+            if line.strip():
+                yield f"stdin line {n}", line
+
+
+def _main(argv: list[str] | None) -> int:
+    p = build_parser()
+    a = p.parse_args(argv)
+    setup_logging(PROG, a.verbose)
+    if a.list_devices:
+        print(audio_io.format_device_list("output"))
+        return 0
+    if not a.text:
+        p.error("no message given (pass TEXT, or '-' to read standard input)")
+    if a.text.count("-") > 1:
+        p.error("'-' (standard input) may be given only once")
+    if a.gl_iters < 1 or a.threads < 1:
+        p.error("--gl-iters and --threads must be >= 1")
+    # Check every command-line message before sending anything.
+    for i, t in enumerate(a.text):
+        if t != "-":
+            try:
+                _encode(t)
+            except CliError as e:
+                where = f"message {i + 1}: " if len(a.text) > 1 else ""
+                raise CliError(f"{where}{one_line(e)}") from e
+    device = None
+    if a.out is None and a.device:
+        device = audio_io.find_device(a.device, kind="output")
+    from .transmitter import Transmitter
+
+    tx = Transmitter(bundle=load_bundle(a.models, a.threads), gl_iters=a.gl_iters)
+    sr = tx.sample_rate
+    gap = np.zeros(int(round(a.gap * sr)), np.float32)
+    parts: list[np.ndarray] = []
+    sent = bad = 0
+    for label, text in _messages(a.text):
+        try:
+            ids = _encode(text)
+        except CliError as e:
+            print(f"{PROG}: error: {label}: {one_line(e)}", file=sys.stderr)
+            bad += 1
+            continue
+        t0 = time.monotonic()
+        wav = tx.synthesize_ids(ids) * np.float32(a.volume)
+        log.info("%s: %d tokens, %.2f s of audio (synthesised in %.2f s)", label, len(ids),
+                 len(wav) / sr, time.monotonic() - t0)
+        if a.out is not None:
+            if parts:
+                parts.append(gap)
+            parts.append(wav)
+        else:
+            if sent and a.gap > 0:
+                time.sleep(a.gap)
+            underflows = audio_io.play(wav, device=device, sample_rate=sr)
+            if underflows:
+                log.warning("%s: %d output underflow(s) during playback", label, underflows)
+        sent += 1
+    if a.out is not None:
+        if not parts:
+            raise CliError("no message to write")
+        audio_io.write_wav(a.out, np.concatenate(parts), sr)
+        log.info("wrote %s (%d message(s), %.2f s)", a.out, sent,
+                 sum(len(x) for x in parts) / sr)
+    elif sent == 0 and bad == 0:
+        raise CliError("no message on standard input")
+    return 2 if bad else 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_main(PROG, _main, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,109 @@
+"""Transmitter: text -> the waveform of a whole Artoo transmission.
+
+    text --vocab.encode--> ids --framing.encode_message--> segments
+    segment tokens --TTS (ONNX)--> 40-bin log-mel --Griffin-Lim--> token audio
+    token audio --peak 0.9--> preamble.assemble (lead, chirp, guard, tokens, tail)
+
+Every segment is its own transmission (own chirp); segments of one message
+are separated by ``gap_s`` of silence. The result is float32 at 16 kHz.
+"""
+from __future__ import annotations
+
+import logging
+from typing import Any, Sequence
+
+import numpy as np
+
+from . import framing, vocab
+from .config import AUDIO
+from .griffinlim import vocode
+from .preamble import assemble
+
+log = logging.getLogger(__name__)
+
+PEAK = 0.9  # token audio is peak-normalised to this (the training channel assumes it)
+
+__all__ = ["Transmitter", "PEAK"]
+
+
+def _peak_normalize(x: np.ndarray, peak: float = PEAK) -> np.ndarray:
+    x = np.asarray(x, np.float32)
+    m = float(np.max(np.abs(x))) if x.size else 0.0
+    return (x * np.float32(peak / m)).astype(np.float32) if m > 0 else x
+
+
+class Transmitter:
+    """Text -> transmission audio.
+
+    ``bundle``: anything with ``tts_mel(ids) -> (T, 40) float32`` (a
+    :class:`edge_runtime.inference.ModelBundle`, or a stand-in in tests); when
+    omitted the ONNX models are loaded from ``models_dir`` (or $ARTOO_MODELS,
+    see :func:`edge_runtime.inference.resolve_models_dir`).
+    """
+
+    def __init__(self, models_dir: str | None = None, bundle: Any = None,
+                 gl_iters: int = AUDIO.gl_iters, threads: int = 1) -> None:
+        if bundle is None:
+            from .inference import ModelBundle  # lazy: onnxruntime import is slow on a Pi
+
+            bundle = ModelBundle.load(models_dir, threads=threads)
+        self.bundle = bundle
+        self.gl_iters = int(gl_iters)
+        self.sample_rate = AUDIO.sample_rate
+
+    # -- building blocks ----------------------------------------------------
+    def token_audio(self, seg_tokens: Sequence[int]) -> np.ndarray:
+        """TTS + Griffin-Lim for one framed segment, peak-normalised to 0.9."""
+        mel = np.asarray(self.bundle.tts_mel([int(t) for t in seg_tokens]), np.float32)
+        if mel.ndim != 2 or mel.shape[1] != AUDIO.n_mels:
+            raise ValueError(f"TTS returned a mel of shape {mel.shape}, expected (T, {AUDIO.n_mels})")
+        return _peak_normalize(vocode(mel, n_iter=self.gl_iters))
+
+    def segment_audio(self, seg_tokens: Sequence[int]) -> np.ndarray:
+        """One segment's complete transmission: lead, chirp, guard, tokens, tail."""
+        return assemble(self.token_audio(seg_tokens))
+
+    # -- whole messages -----------------------------------------------------
+    def segments(self, ids: Sequence[int], msg_id: int | None = None) -> list[list[int]]:
+        ids = [int(i) for i in ids]
+        if not ids:
+            raise ValueError("empty message")
+        if msg_id is None:
+            msg_id = framing.new_msg_id(ids)
+        return framing.encode_message(ids, msg_id)
+
+    def synthesize_ids(self, ids: Sequence[int], gap_s: float = 0.3,
+                       msg_id: int | None = None) -> np.ndarray:
+        """Payload ids (4..127) -> all segments' audio, ``gap_s`` silence between them."""
+        if gap_s < 0:
+            raise ValueError(f"gap must be >= 0, got {gap_s}")
+        segs = self.segments(ids, msg_id)
+        gap = np.zeros(int(round(gap_s * self.sample_rate)), np.float32)
+        parts: list[np.ndarray] = []
+        for k, seg in enumerate(segs):
+            if k:
+                parts.append(gap)
+            parts.append(self.segment_audio(seg))
+        log.debug("message of %d tokens -> %d segment(s), %.2f s", len(ids), len(segs),
+                  sum(len(p) for p in parts) / self.sample_rate)
+        return np.concatenate(parts).astype(np.float32)
+
+    def synthesize(self, text: str, gap_s: float = 0.3) -> np.ndarray:
+        """Text -> whole transmission (float32, 16 kHz).
+
+        Raises ValueError("empty message") for text without tokens and
+        :class:`edge_runtime.vocab.VocabError` (a ValueError) naming any
+        character outside the vocabulary.
+        """
+        ids = self.encode(text)
+        return self.synthesize_ids(ids, gap_s=gap_s)
+
+    @staticmethod
+    def encode(text: str) -> list[int]:
+        """vocab.encode plus the empty-message check (what synthesize() applies)."""
+        if not isinstance(text, str):
+            raise TypeError(f"text must be str, got {type(text).__name__}")
+        ids = vocab.encode(text)
+        if not ids:
+            raise ValueError("empty message")
+        return ids
