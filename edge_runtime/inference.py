@@ -1,0 +1,262 @@
+"""Load the exported Artoo graphs and run them (numpy + onnxruntime only).
+
+    bundle = ModelBundle.load()            # int8 graphs from resolve_models_dir()
+    mel = bundle.tts_mel(ids)              # (T, 40) float32 log-mel
+    logp = bundle.asr_logits(mel)          # (T', 128) float32 log-softmax
+
+The models directory (see :func:`resolve_models_dir`) holds ``artoo.json``
+(written by ``artoo-export``) and the graphs it names. Every graph's sha256
+is checked against the manifest before onnxruntime sees it; the bytes that
+were hashed are the bytes that are loaded.
+"""
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import onnxruntime as ort
+
+from .config import AUDIO
+from .vocab import TOKENS, VOCAB_SIZE, ctc_greedy
+
+MANIFEST = "artoo.json"
+FORMAT = "artoo-models"
+SUPPORTED_FORMAT_VERSION = 1
+ENV_VAR = "ARTOO_MODELS"
+# Front-end settings the graphs are tied to: a mismatch means another mel.
+_FRONT_END_KEYS = ("sample_rate", "n_fft", "hop", "n_mels", "f_min", "f_max")
+_IO = {
+    "tts": (["tokens"], ["mel", "durations"]),
+    "asr": (["mel"], ["logits"]),
+}
+
+
+class ModelError(Exception):
+    """The models cannot be found, verified or loaded. The message is one line."""
+
+    def __init__(self, message: object):
+        super().__init__(" ".join(str(message).split()))
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__
+
+
+def resolve_models_dir(path: str | os.PathLike | None = None) -> Path:
+    """Where the models live: `path` if given, else $ARTOO_MODELS, else
+    <sys.prefix>/share/artoo/models if that exists (a `pip install .`), else
+    the checkout's models/ next to the package. Nothing is checked beyond that."""
+    if path is not None and str(path) != "":
+        return Path(path).expanduser()
+    env = os.environ.get(ENV_VAR)
+    if env:
+        return Path(env).expanduser()
+    shared = Path(sys.prefix) / "share" / "artoo" / "models"
+    if shared.is_dir():
+        return shared
+    return Path(__file__).resolve().parent.parent / "models"
+
+
+def _session(data: bytes, threads: int, where: Path) -> ort.InferenceSession:
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.log_severity_level = 3
+    # Threads sleep instead of spinning between runs: the robot's audio
+    # capture shares these cores.
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    try:
+        return ort.InferenceSession(data, so, providers=["CPUExecutionProvider"])
+    except Exception as e:  # noqa: BLE001 - onnxruntime raises several types
+        raise ModelError(f"{where}: onnxruntime cannot load the graph: {_first_line(e)}") from e
+
+
+def _log_softmax(x: np.ndarray) -> np.ndarray:
+    m = np.max(x, axis=-1, keepdims=True)
+    z = x - m
+    return (z - np.log(np.sum(np.exp(z), axis=-1, keepdims=True))).astype(np.float32, copy=False)
+
+
+class ModelBundle:
+    """The TTS and ASR onnxruntime sessions of one verified export."""
+
+    def __init__(self, models_dir: Path, manifest: dict[str, Any], variant: str,
+                 tts: ort.InferenceSession, asr: ort.InferenceSession, threads: int):
+        self._dir = models_dir
+        self._manifest = manifest
+        self._variant = variant
+        self._tts = tts
+        self._asr = asr
+        self._threads = threads
+        self._graphs = manifest["graphs"][variant]
+
+    # ------------------------------------------------------------------ loading
+    @classmethod
+    def load(cls, models_dir: str | os.PathLike | None = None, threads: int = 1, quantized: bool = True) -> "ModelBundle":
+        """Read artoo.json, verify and load the graphs.
+
+        quantized=True takes the int8 graphs, or the fp32 ones when the export
+        has no int8 variant; quantized=False requires the fp32 graphs.
+        Raises ModelError (missing directory, manifest or graph; sha256
+        mismatch; a graph onnxruntime rejects; a manifest this runtime cannot use).
+        """
+        if not isinstance(threads, int) or isinstance(threads, bool) or threads < 1:
+            raise ValueError(f"threads must be a positive integer, not {threads!r}")
+        root = resolve_models_dir(models_dir)
+        if not root.is_dir():
+            raise ModelError(f"models directory not found: {root} (run artoo-export, or set ${ENV_VAR})")
+        manifest = _read_manifest(root / MANIFEST)
+        variant, graphs = _pick_variant(manifest, quantized, root / MANIFEST)
+        sessions = {}
+        for role in ("tts", "asr"):
+            entry = graphs.get(role)
+            if not isinstance(entry, dict) or not isinstance(entry.get("file"), str) or not isinstance(entry.get("sha256"), str):
+                raise ModelError(f"{root / MANIFEST}: graphs.{variant}.{role} needs 'file' and 'sha256'")
+            path = root / entry["file"]
+            data = _read_verified(path, entry["sha256"])
+            sess = _session(data, threads, path)
+            _check_io(sess, role, path)
+            sessions[role] = sess
+        return cls(root, manifest, variant, sessions["tts"], sessions["asr"], threads)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def manifest(self) -> dict[str, Any]:
+        """A copy of artoo.json."""
+        return copy.deepcopy(self._manifest)
+
+    @property
+    def models_dir(self) -> Path:
+        return self._dir
+
+    @property
+    def variant(self) -> str:
+        """'int8' or 'fp32': which graphs were loaded."""
+        return self._variant
+
+    @property
+    def quantized(self) -> bool:
+        return self._variant != "fp32"
+
+    @property
+    def quantization(self) -> str:
+        """The export's quantisation method ('fp32', 'dyn-matmul-u8-wconv', ...)."""
+        return str(self._graphs["tts"].get("quantization", self._variant))
+
+    @property
+    def tts_path(self) -> Path:
+        return self._dir / self._graphs["tts"]["file"]
+
+    @property
+    def asr_path(self) -> Path:
+        return self._dir / self._graphs["asr"]["file"]
+
+    @property
+    def threads(self) -> int:
+        return self._threads
+
+    # ------------------------------------------------------------------ inference
+    def tts(self, ids: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+        """Token ids -> (mel (T, n_mels) float32, durations (L,) int64 frames per token)."""
+        tokens = np.asarray(ids, dtype=np.int64)
+        if tokens.ndim != 1 or tokens.size == 0:
+            raise ValueError(f"ids must be a non-empty 1-D sequence, got shape {tokens.shape}")
+        if tokens.min() < 0 or tokens.max() >= VOCAB_SIZE:
+            raise ValueError(f"token id out of range 0..{VOCAB_SIZE - 1}")
+        mel, dur = self._tts.run(None, {"tokens": tokens[None]})
+        return np.ascontiguousarray(mel[0], dtype=np.float32), dur[0]
+
+    def tts_mel(self, ids: Sequence[int]) -> np.ndarray:
+        """Token ids -> log-mel (T, n_mels) float32, T = sum of the predicted durations."""
+        return self.tts(ids)[0]
+
+    def asr_logits(self, mel: np.ndarray) -> np.ndarray:
+        """Log-mel (T, n_mels) (or (1, T, n_mels)) -> CTC log-probabilities
+        (T', vocab) float32, T' = (T - 1) // 4 + 1."""
+        x = np.asarray(mel, dtype=np.float32)
+        if x.ndim == 3 and x.shape[0] == 1:
+            x = x[0]
+        if x.ndim != 2 or x.shape[1] != AUDIO.n_mels or x.shape[0] < 1:
+            raise ValueError(f"mel must be (T, {AUDIO.n_mels}) with T >= 1, got shape {np.shape(mel)}")
+        logits = self._asr.run(None, {"mel": np.ascontiguousarray(x)[None]})[0][0]
+        return _log_softmax(logits)
+
+    def asr_greedy(self, mel: np.ndarray) -> list[int]:
+        """Greedy CTC decode of a log-mel: token ids (blanks and repeats collapsed)."""
+        return ctc_greedy(np.argmax(self.asr_logits(mel), axis=-1).tolist())
+
+    def __repr__(self) -> str:
+        step = (self._manifest.get("checkpoint") or {}).get("step")
+        return f"ModelBundle({str(self._dir)!r}, variant={self._variant!r}, step={step}, threads={self._threads})"
+
+
+# ---------------------------------------------------------------------- helpers
+def _read_manifest(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise ModelError(f"manifest not found: {path} (run artoo-export)")
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise ModelError(f"{path}: unreadable manifest: {_first_line(e)}") from e
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise ModelError(f"{path}: not an Artoo model manifest (format {FORMAT!r} expected)")
+    version = manifest.get("format_version")
+    if not isinstance(version, int) or version > SUPPORTED_FORMAT_VERSION or version < 1:
+        raise ModelError(f"{path}: manifest format_version {version!r}; this runtime reads up to {SUPPORTED_FORMAT_VERSION}")
+    if manifest.get("vocabulary") != TOKENS:
+        raise ModelError(f"{path}: the manifest's vocabulary differs from edge_runtime.vocab ({VOCAB_SIZE} tokens)")
+    audio = manifest.get("audio")
+    if not isinstance(audio, dict):
+        raise ModelError(f"{path}: manifest has no audio settings")
+    ours = AUDIO.to_dict()
+    diff = [k for k in _FRONT_END_KEYS if audio.get(k) != ours[k]]
+    if diff:
+        shown = ", ".join(f"{k} {audio.get(k)!r} != {ours[k]!r}" for k in diff)
+        raise ModelError(f"{path}: models were exported for another mel front end ({shown})")
+    return manifest
+
+
+def _pick_variant(manifest: dict[str, Any], quantized: bool, where: Path) -> tuple[str, dict]:
+    graphs = manifest.get("graphs")
+    if not isinstance(graphs, dict) or not graphs:
+        raise ModelError(f"{where}: manifest lists no graphs")
+    order = ("int8", "fp32") if quantized else ("fp32",)
+    for v in order:
+        if isinstance(graphs.get(v), dict):
+            return v, graphs[v]
+    have = ", ".join(sorted(graphs)) or "none"
+    want = "int8 or fp32" if quantized else "fp32 (export with --quantize none)"
+    raise ModelError(f"{where}: no {want} graphs in the manifest (has: {have})")
+
+
+def _read_verified(path: Path, expected: str) -> bytes:
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise ModelError(f"graph not found: {path}") from None
+    except OSError as e:
+        raise ModelError(f"{path}: cannot read graph: {e.strerror or _first_line(e)}") from e
+    actual = hashlib.sha256(data).hexdigest()
+    if actual != expected.lower():
+        raise ModelError(f"{path}: sha256 mismatch (manifest {expected}, file {actual}); the graph is corrupt or not from this export")
+    return data
+
+
+def _check_io(sess: ort.InferenceSession, role: str, path: Path) -> None:
+    ins = [i.name for i in sess.get_inputs()]
+    outs = [o.name for o in sess.get_outputs()]
+    want_in, want_out = _IO[role]
+    if ins != want_in or outs != want_out:
+        raise ModelError(f"{path}: {role.upper()} graph has inputs {ins} / outputs {outs}, expected {want_in} / {want_out}")
+
+
+__all__ = ["ModelBundle", "ModelError", "resolve_models_dir"]
