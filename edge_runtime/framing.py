@@ -14,7 +14,8 @@ meaning is purely positional, so no vocabulary slots are spent on framing.
 * MSGID (0..63) tells segments of different messages apart
   (:func:`new_msg_id`).
 * SEGIDX is the 0-based segment index, SEGCOUNT is the segment count minus 1,
-  so a message has at most 64 segments = 2560 payload tokens (a 1,500-character
+  sent rotated by 32 (digit (count - 1 + 32) mod 64) so that a one-segment
+  frame does not repeat a token in its header; a message has at most 64 segments = 2560 payload tokens (a 1,500-character
   message needs 38).
 * CRC = CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no final
   xor) over the bytes ``[MSGID, SEGIDX, SEGCOUNT, *payload]`` where the three
@@ -113,11 +114,19 @@ class Segment:
     payload: tuple[int, ...]
 
 
+# SEGCOUNT goes on the air rotated by half the digit range. Unrotated, every
+# single-segment frame would carry SEGIDX=0, SEGCOUNT-1=0 as the same token
+# twice in a row, and a repeated token is the one thing a CTC receiver of
+# 6-frame chips (1.5 encoder frames each) finds hard to keep apart.
+_COUNT_ROTATION = 32
+
+
 def _segment_tokens(msg_id: int, index: int, count: int, payload: Sequence[int]) -> list[int]:
     header = [msg_id, index, count - 1]
     crc = _crc16_fast(header + list(payload))
     crc_digits = [crc >> 12, (crc >> 6) & 0x3F, crc & 0x3F]
-    return [SOS, *(digit(h) for h in header), *payload, *(digit(c) for c in crc_digits), EOS]
+    on_air = [msg_id, index, (count - 1 + _COUNT_ROTATION) % N_DIGITS]
+    return [SOS, *(digit(h) for h in on_air), *payload, *(digit(c) for c in crc_digits), EOS]
 
 
 def encode_message(ids: list[int], msg_id: int) -> list[list[int]]:
@@ -150,7 +159,8 @@ def _parse_span(body: Sequence[int]) -> Segment | None:
     crc_d = [_undigit(t) for t in body[-CRC_LEN:]]
     if min(header) < 0 or min(crc_d) < 0 or crc_d[0] > 15:
         return None
-    msg_id, index, count_m1 = header
+    msg_id, index, count_m1 = header[0], header[1], (header[2] - _COUNT_ROTATION) % N_DIGITS
+    header = [msg_id, index, count_m1]
     if index > count_m1:
         return None
     payload = tuple(body[HEADER_LEN:-CRC_LEN])
