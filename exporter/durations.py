@@ -41,7 +41,7 @@ def _batches(msgs: list[list[int]], batch: int, rng: np.random.Generator, framed
         yield torch.tensor([group[i] for i in pick])
 
 
-def calibrate(tts: TTS, msgs: list[list[int]], steps: int = 400, batch: int = 32, seed: int = 0) -> dict:
+def calibrate(tts: TTS, msgs: list[list[int]], steps: int = 600, batch: int = 32, seed: int = 0) -> dict:
     """Fit tts.duration in place; returns the rounded-duration histogram after."""
     from .train import framed  # the same framing the networks were trained on
 
@@ -49,7 +49,9 @@ def calibrate(tts: TTS, msgs: list[list[int]], steps: int = 400, batch: int = 32
     target = float(np.log1p(AUDIO.frames_per_token))
     tts.eval()
     tts.duration.train()
+    tts.duration.drop.eval()  # BatchNorm re-estimates its statistics; no dropout noise
     opt = torch.optim.Adam(tts.duration.parameters(), lr=1e-3)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
     it = _batches(msgs, batch, rng, framed)
     for step in range(steps):
         tok = next(it)
@@ -59,8 +61,9 @@ def calibrate(tts: TTS, msgs: list[list[int]], steps: int = 400, batch: int = 32
         opt.zero_grad()
         loss.backward()
         opt.step()
+        sched.step()
         if step % 100 == 0:
-            log.info("durations step %d loss %.5f", step, float(loss))
+            log.info("durations step %d loss %.5f", step, float(loss.detach()))
     tts.eval()
     hist: dict[int, int] = {}
     with torch.no_grad():
@@ -76,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m exporter.durations", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", type=Path, required=True)
     ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--steps", type=int, default=400)
+    ap.add_argument("--steps", type=int, default=600)
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     st = torch.load(a.checkpoint, map_location="cpu", weights_only=False)

@@ -263,6 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ckpt-every", type=int, default=100)
     p.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
     p.add_argument("--workers", type=int, default=1, help="data worker processes (0 = build batches inline)")
+    p.add_argument("--calibrate-steps", type=int, default=600, help="duration-predictor calibration steps after training (0 = skip)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -431,6 +432,17 @@ def main(argv: list[str] | None = None) -> int:
     if main_proc and not (out / "best.pt").exists():
         st = torch.load(out / "last.pt", weights_only=False)
         save(out / "best.pt", {"step": st["step"], "tts": st["tts"], "asr": st["asr"], "val": {}, **meta})
+    if main_proc and not args.ps_only and args.calibrate_steps > 0:
+        # Last stage: fit the duration predictor on unpadded batches (exporter/durations.py).
+        from .durations import calibrate
+
+        st = torch.load(out / "best.pt", weights_only=False)
+        tts_cal = TTS(TTSConfig(**st["tts_cfg"]))
+        tts_cal.load_state_dict(st["tts"])
+        hist = calibrate(tts_cal, corpus["train"], steps=args.calibrate_steps)
+        st["tts"], st["duration_calibration"] = tts_cal.state_dict(), {"steps": args.calibrate_steps, "histogram": hist}
+        save(out / "best.pt", st)
+        log.info("duration calibration: %s", dict(sorted(hist.items())))
     if world > 1:
         torch.distributed.destroy_process_group()
     return 0

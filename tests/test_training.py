@@ -59,7 +59,7 @@ def test_training_smoke(tmp_path):
     from exporter.train import main
 
     rc = main(["--steps", "3", "--batch-size", "4", "--out", str(tmp_path), "--val-every", "3", "--val-size", "2",
-               "--quiet", "--workers", "0", "--phase0", "0.34", "--phase1", "0.67", "--warmup", "2"])
+               "--quiet", "--workers", "0", "--phase0", "0.34", "--phase1", "0.67", "--warmup", "2", "--calibrate-steps", "2"])
     assert rc == 0
     rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [1, 2, 3]
@@ -70,5 +70,5 @@ def test_training_smoke(tmp_path):
     assert st["step"] == 3 and (tmp_path / "best.pt").exists()
     # Resume continues from the checkpoint.
     assert main(["--steps", "4", "--batch-size", "4", "--out", str(tmp_path), "--resume", "--val-every", "100",
-                 "--quiet", "--workers", "0", "--warmup", "2"]) == 0
+                 "--quiet", "--workers", "0", "--warmup", "2", "--calibrate-steps", "0"]) == 0
     assert torch.load(tmp_path / "last.pt", weights_only=False)["step"] == 4
