@@ -6,8 +6,9 @@ For each scheme (see exporter.export.QUANT_METHODS) it reports:
 
 * graph sizes (bytes on disk, both graphs and the total);
 * latency: onnxruntime CPU, 1 intra-op thread, median of --runs after 3
-  warm-ups, TTS on a 48-token segment (the longest: 40 payload + 8 framing),
-  ASR on a 300-frame window (the model window);
+  warm-ups (the schemes take turns, run by run), TTS on a 48-token segment
+  (the longest: 40 payload + 8 framing), ASR on a 300-frame window (the
+  model window);
 * TTS fidelity vs fp32 on --messages random framed messages: fraction with
   identical predicted durations, mean |duration - fp32| in frames per token,
   max / mean |mel - mel_fp32| compared token by token (each token's first
@@ -20,11 +21,47 @@ For each scheme (see exporter.export.QUANT_METHODS) it reports:
   (TTS -> GL -> logmel -> ASR, no channel). The CERs only mean something for a
   trained checkpoint.
 
-The schemes: (a) dynamic int8, MatMul/Gemm weights only; (a') the same per
-channel; (a+) (a) with the Conv kernels and embedding additionally *stored*
-int8 (DequantizeLinear -> float op); (b) dynamic uint8 incl. Conv (becomes
-ConvInteger, which onnxruntime runs only for uint8); (c) static QDQ, per-channel
-int8 weights, MinMax calibration on synthesizer data.
+The schemes (exporter.export.QUANT_METHODS): (a) dyn-matmul: dynamic, int8
+MatMul/Gemm weights only; (a') dyn-matmul-pc: the same per channel; (a'')
+dyn-matmul-u8: uint8 weights; (a+) dyn-matmul-u8-wconv: (a'') with the Conv
+kernels and the embedding also *stored* int8 (DequantizeLinear -> float op);
+(b0) dyn-all-s8: quantize_dynamic's defaults (Conv -> ConvInteger(u8, s8));
+(b) dyn-all-u8: uint8 weights incl. Conv (ConvInteger(u8, u8)); (c)
+static-qdq: static QDQ, per-channel int8 weights, uint8 activations, MinMax
+calibration on synthesizer data (PS mels + fp32 TTS mels for the ASR, framed
+random messages for the TTS).
+
+Results (runs/main best.pt, step 1500; x86-64 AVX2 without VNNI, 2 cores
+shared with a training run, onnxruntime 1.32, 1 thread; latencies are for
+size, not speed: int8 buys no time on this CPU at these matrix sizes):
+
+    | method              | TTS bytes | ASR bytes | total MB | TTS ms | ASR ms | mel max|d| | mel mean|d| | max|d| same-dur | dur == | |d dur| | ASR tok agree | ASR seq == | PS CER | TTS>ASR CER | TTS>GL>ASR CER |
+    |---------------------|-----------|-----------|----------|--------|--------|------------|-------------|-----------------|--------|---------|---------------|------------|--------|-------------|----------------|
+    | fp32                | 4,789,596 | 3,822,983 |     8.61 |   28.2 |   10.2 |      0.000 |      0.0000 |           0.000 |   1.00 |   0.000 |         1.000 |       1.00 |  0.034 |       0.051 |          0.056 |
+    | dyn-matmul          | 1,650,317 | 1,117,176 |     2.77 |   27.7 |    9.9 |      1.425 |      0.0198 |           1.425 |   0.72 |   0.010 |         0.999 |       0.96 |  0.034 |       0.049 |          0.058 |
+    | dyn-matmul-pc       | 1,686,522 | 1,149,346 |     2.84 |   28.4 |   10.3 |      1.943 |      0.0531 |           1.943 |   0.68 |   0.013 |         0.993 |       0.80 |  0.035 |       0.048 |          0.063 |
+    | dyn-matmul-u8       | 1,650,327 | 1,117,192 |     2.77 |   26.9 |   10.1 |      0.123 |      0.0087 |           0.110 |   0.72 |   0.010 |         0.999 |       0.98 |  0.035 |       0.052 |          0.057 |
+    | dyn-matmul-u8-wconv | 1,308,960 | 1,070,541 |     2.38 |   26.6 |   10.4 |      0.292 |      0.0096 |           0.176 |   0.70 |   0.013 |         1.000 |       1.00 |  0.034 |       0.050 |          0.054 |
+    | dyn-all-s8          | 1,308,376 | 1,071,219 |     2.38 |   28.2 |   12.9 |      1.423 |      0.0214 |           1.287 |   0.54 |   0.024 |         0.999 |       0.98 |  0.035 |       0.048 |          0.051 |
+    | dyn-all-u8          | 1,308,387 | 1,071,238 |     2.38 |   30.6 |   10.7 |      0.187 |      0.0105 |           0.163 |   0.46 |   0.024 |         0.999 |       0.96 |  0.036 |       0.050 |          0.060 |
+    | static-qdq          | 1,407,452 | 1,108,326 |     2.52 |   36.2 |   10.9 |      1.912 |      0.0627 |           1.897 |   0.38 |   0.035 |         0.995 |       0.86 |  0.036 |       0.058 |          0.061 |
+
+* (a) and (a') are 10x worse on the mel than (a''), which differs only in
+  uint8 weights: the signature of onnxruntime's u8 x s8 kernel saturating
+  on AVX2 without VNNI (max |d| same-dur 1.4 vs 0.11).
+* (a) / (a'') miss the 2.5 MB budget (2.77 MB): the duration predictor's
+  Conv kernels and the embedding stay fp32. (a+) stores those int8 per
+  channel (the ops still run in float): 2.38 MB, ASR agreement 1.000, and
+  the end-to-end CERs match fp32. It is the default.
+* (b0), quantize_dynamic's defaults, makes ConvInteger(u8, s8): 1.32 runs it,
+  but onnxruntime 1.16.3 (still allowed by pyproject) refuses the graph with
+  NOT_IMPLEMENTED. (b) (uint8 ConvInteger) runs everywhere but quantises the
+  duration predictor's activations: twice the duration changes of (a+).
+* (c) static QDQ: per-tensor MinMax activation ranges calibrated on PS data
+  are the least faithful (duration changes in 62% of messages, ASR sequence
+  agreement 0.86) and the largest int8 file.
+* "dur ==" < 1 everywhere: a predicted log-duration near a rounding boundary
+  flips by one frame (|d dur| ~0.01 frame per token); CTC does not mind.
 """
 from __future__ import annotations
 
@@ -49,15 +86,26 @@ from exporter import export as ex  # noqa: E402
 from exporter.metrics import edit_distance  # noqa: E402
 
 
-def median_ms(fn, runs: int, warmup: int = 3) -> float:
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        fn()
-        ts.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(ts)
+def time_interleaved(rows: list[dict], msgs: list[list[int]], runs: int, warmup: int = 3) -> None:
+    """Median latency per scheme; the schemes take turns run by run, so a
+    change in background load hits them all alike."""
+    long_msg = (msgs[int(np.argmax([len(m) for m in msgs]))] * 2)[:48]
+    window = ex.ps_mel(long_msg)[:300]
+    live = [r for r in rows if "_sessions" in r and "error" not in r]
+    times: dict[int, tuple[list[float], list[float]]] = {id(r): ([], []) for r in live}
+    for i in range(warmup + runs):
+        for r in live:
+            s_tts, s_asr = r["_sessions"]
+            t0 = time.perf_counter()
+            ex.run_tts(s_tts, long_msg)
+            t1 = time.perf_counter()
+            ex.run_asr(s_asr, window)
+            t2 = time.perf_counter()
+            if i >= warmup:
+                times[id(r)][0].append((t1 - t0) * 1e3)
+                times[id(r)][1].append((t2 - t1) * 1e3)
+    for r in live:
+        r["tts_ms"], r["asr_ms"] = (statistics.median(x) for x in times[id(r)])
 
 
 def agreement(refs: list[list[int]], hyps: list[list[int]]) -> tuple[float, float]:
@@ -80,15 +128,7 @@ def aligned_diff(mel: np.ndarray, dur: np.ndarray, rmel: np.ndarray, rdur: np.nd
 
 def evaluate(tts_path: Path, asr_path: Path, msgs: list[list[int]], ps: list[np.ndarray], runs: int, ref: dict | None) -> dict:
     s_tts, s_asr = ex.session(tts_path, 1), ex.session(asr_path, 1)
-    long_msg = msgs[int(np.argmax([len(m) for m in msgs]))]
-    long_msg = (long_msg * 2)[:48]
-    window = ex.ps_mel(long_msg)[:300]
-    res = {
-        "tts_bytes": tts_path.stat().st_size,
-        "asr_bytes": asr_path.stat().st_size,
-        "tts_ms": median_ms(lambda: ex.run_tts(s_tts, long_msg), runs),
-        "asr_ms": median_ms(lambda: ex.run_asr(s_asr, window), runs),
-    }
+    res = {"tts_bytes": tts_path.stat().st_size, "asr_bytes": asr_path.stat().st_size, "_sessions": (s_tts, s_asr)}
     tts_out = [ex.run_tts(s_tts, m) for m in msgs]
     asr_ps = [ex.greedy(ex.run_asr(s_asr, m)) for m in ps]
     asr_tts = [ex.greedy(ex.run_asr(s_asr, mel)) for mel, _ in tts_out]
@@ -178,6 +218,7 @@ def main(argv: list[str] | None = None) -> int:
                 ref = row
             rows.append(row)
             print(f"  {method}: done", file=sys.stderr, flush=True)
+        time_interleaved(rows, msgs, args.runs)
     print(f"checkpoint {args.checkpoint} (step {ck.get('step')}), {args.messages} messages, onnxruntime 1 thread, median of {args.runs}")
     print(f"fp32 ONNX vs torch: TTS max |d| {ver['tts_max_abs']:.2e}, ASR max |d| {ver['asr_max_abs']:.2e}")
     print(table(rows))

@@ -121,6 +121,8 @@ class ModelBundle:
             entry = graphs.get(role)
             if not isinstance(entry, dict) or not isinstance(entry.get("file"), str) or not isinstance(entry.get("sha256"), str):
                 raise ModelError(f"{root / MANIFEST}: graphs.{variant}.{role} needs 'file' and 'sha256'")
+            if Path(entry["file"]).name != entry["file"] or entry["file"] in ("", ".", ".."):
+                raise ModelError(f"{root / MANIFEST}: graph file {entry['file']!r} must be a plain name inside the models directory")
             path = root / entry["file"]
             data = _read_verified(path, entry["sha256"])
             sess = _session(data, threads, path)
