@@ -50,18 +50,23 @@ def _first_line(e: BaseException) -> str:
 
 
 def resolve_models_dir(path: str | os.PathLike | None = None) -> Path:
-    """Where the models live: `path` if given, else $ARTOO_MODELS, else
-    <sys.prefix>/share/artoo/models if that exists (a `pip install .`), else
-    the checkout's models/ next to the package. Nothing is checked beyond that."""
+    """Where the models live: `path` if given, else $ARTOO_MODELS, else the
+    checkout's models/ next to the package if it holds a manifest, else
+    <sys.prefix>/share/artoo/models (a `pip install .`)."""
     if path is not None and str(path) != "":
         return Path(path).expanduser()
     env = os.environ.get(ENV_VAR)
     if env:
         return Path(env).expanduser()
+    # A checkout's own models/ wins over an installed copy, so a re-export in
+    # a development tree is never shadowed by what an earlier install copied.
+    checkout = Path(__file__).resolve().parent.parent / "models"
+    if (checkout / MANIFEST).is_file():
+        return checkout
     shared = Path(sys.prefix) / "share" / "artoo" / "models"
     if shared.is_dir():
         return shared
-    return Path(__file__).resolve().parent.parent / "models"
+    return checkout
 
 
 def _session(data: bytes, threads: int, where: Path) -> ort.InferenceSession:
