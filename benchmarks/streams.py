@@ -1,0 +1,567 @@
+"""Seeded multi-message test streams through simulated and measured channels,
+decoded by the real streaming Receiver, and scored.
+
+    python -m benchmarks.streams [--n 100] [--seed 0] [--models DIR] [--conditions a,b]
+    python benchmarks/bench_streams.py ...          (the same CLI)
+
+A stream is: 1 s of lead-in, then N messages from the held-out corpus split
+(``exporter.corpus.build_corpus()["test"]``, decoded to text, distinct texts),
+each transmitted by the real :class:`edge_runtime.Transmitter`, separated by
+random gaps of 0.3-2 s, then 1.5 s of run-out. The clean stream goes through one
+channel condition (``CONDITIONS``):
+
+* ``mixed 0 dB`` / ``mixed 5 dB``: white+pink+brown noise;
+* ``room + real 10 dB``: every transmission convolved with a measured room
+  impulse response (``realdata/rir``, cycled over the 6 rooms) plus real noise
+  (``realdata/noise``, all 12 recordings looped, each at unit power) at 10 dB;
+* ``drift +2%`` / ``drift -2%``: the receiver's clock 2 % fast / slow, plus mixed
+  noise at 10 dB;
+* ``hard clip``: the speaker hard-clips at 0.25 (peak 0.9 before), plus mixed
+  noise at 10 dB.
+
+SNR is active-signal power over noise power (``exporter.channel.active_power``:
+frames within 30 dB of the loudest frame), measured on the stream after the room,
+clipping and drift, before the noise.
+
+The Receiver is fed in 0.1 s chunks (as ``artoo-rx`` does) and flushed at the end.
+Scores per condition (rates per sent message):
+
+* **EM** (exact match): the sent message was received valid with identical text
+  (at the right place in the stream: start within 0.5 s of its chirp);
+* **wrong-valid**: a valid message whose text matches no sent message;
+* **duplicates**: a sent message received valid more than once;
+* **invalid**: detections reported ``valid=False`` (failed CRC; not errors);
+* **latency**: stream time from the end of a message's tokens to the moment
+  ``feed`` returned it (median / 95th percentile).
+
+Plus **noise only**: 60 s of real noise alone (5 s from each of the 12 recordings,
+concatenated, seeded offsets) must give no valid message.
+
+``realdata`` is used for evaluation and testing only (never training). Its
+location: $ARTOO_REALDATA, else ``<repo>/../shared/realdata``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from edge_runtime import vocab  # noqa: E402
+from edge_runtime.audio_io import load_wav  # noqa: E402
+from edge_runtime.config import AUDIO, FRAME  # noqa: E402
+
+SR = AUDIO.sample_rate
+CHUNK_S = 0.1
+LEAD_IN_S = 1.0
+RUN_OUT_S = 1.5
+GAP_S = (0.3, 2.0)
+MATCH_TOL_S = 0.5
+
+TARGETS = {"em_5db": 0.95, "wrong_valid": 0.005, "noise_valid": 0}
+
+
+# ----------------------------------------------------------------------------- realdata
+def realdata_dir() -> Path:
+    env = os.environ.get("ARTOO_REALDATA")
+    return Path(env) if env else (REPO.parent / "shared" / "realdata").resolve()
+
+
+def realdata_manifest() -> dict[str, dict]:
+    """path (e.g. 'noise/noise_max_rain.wav') -> its realdata manifest entry."""
+    p = realdata_dir() / "manifest.json"
+    return {e["path"]: e for e in json.loads(p.read_text())}
+
+
+@lru_cache(maxsize=1)
+def noise_files() -> tuple[str, ...]:
+    files = sorted((realdata_dir() / "noise").glob("*.wav"))
+    if not files:
+        raise FileNotFoundError(f"no noise recordings in {realdata_dir() / 'noise'}")
+    return tuple(str(f.relative_to(realdata_dir())) for f in files)
+
+
+@lru_cache(maxsize=1)
+def rir_files() -> tuple[str, ...]:
+    files = sorted((realdata_dir() / "rir").glob("*.wav"))
+    if not files:
+        raise FileNotFoundError(f"no room impulse responses in {realdata_dir() / 'rir'}")
+    return tuple(str(f.relative_to(realdata_dir())) for f in files)
+
+
+@lru_cache(maxsize=32)
+def _load_real(rel: str) -> np.ndarray:
+    x = load_wav(realdata_dir() / rel, SR)
+    x.setflags(write=False)
+    return x
+
+
+@lru_cache(maxsize=32)
+def load_noise(rel: str) -> np.ndarray:
+    """A real noise recording, DC removed, scaled to unit power (float32, read-only, cached)."""
+    x = _load_real(rel).astype(np.float64)
+    x = x - x.mean()
+    y = (x / np.sqrt(np.mean(x**2) + 1e-20)).astype(np.float32)
+    y.setflags(write=False)
+    return y
+
+
+def load_rir(rel: str) -> np.ndarray:
+    return np.asarray(_load_real(rel), np.float32)
+
+
+class NoiseLoop:
+    """Endless real noise at unit power, read in pieces of any size: the
+    recordings in a seeded shuffled order (reshuffled each round), each entered
+    at a random offset in its first half, joined with 20 ms equal-power
+    crossfades. Reads from the cached recordings without copying them, so an
+    hour costs no more memory than a minute."""
+
+    XFADE = int(0.02 * SR)
+
+    def __init__(self, rng: np.random.Generator, files: Sequence[str] | None = None) -> None:
+        self.rng = rng
+        self.files = list(files or noise_files())
+        self._order: list[str] = []
+        self.used: set[str] = set()
+        self._cur = self._pick()
+        self._pos = 0
+        self._xfade = np.zeros(0, np.float32)   # pending crossfaded head of the next file
+
+    def _pick(self) -> np.ndarray:
+        if not self._order:
+            self._order = [self.files[i] for i in self.rng.permutation(len(self.files))]
+        rel = self._order.pop()
+        self.used.add(rel)
+        x = load_noise(rel)
+        return x[int(self.rng.integers(0, max(1, len(x) // 2))):]
+
+    def read(self, n: int) -> np.ndarray:
+        out = np.empty(n, np.float32)
+        got = 0
+        while got < n:
+            if len(self._xfade):
+                take = min(n - got, len(self._xfade))
+                out[got: got + take] = self._xfade[:take]
+                self._xfade = self._xfade[take:]
+                got += take
+                continue
+            left = len(self._cur) - self._pos - self.XFADE
+            if left <= 0:
+                tail = self._cur[self._pos:]
+                nxt = self._pick()
+                while len(nxt) < 2 * self.XFADE:
+                    nxt = self._pick()
+                w = np.linspace(0.0, 1.0, len(tail), dtype=np.float32)
+                self._xfade = nxt[: len(tail)] * np.sqrt(w) + tail * np.sqrt(1.0 - w)
+                self._cur, self._pos = nxt, len(tail)
+                continue
+            take = min(n - got, left)
+            out[got: got + take] = self._cur[self._pos: self._pos + take]
+            self._pos += take
+            got += take
+        return out
+
+
+def noise_only(seconds: float = 60.0, seed: int = 0, rms: float = 0.1) -> tuple[np.ndarray, list[str]]:
+    """``seconds`` of real noise: an equal share of every recording (5 s each for
+    60 s), seeded offsets, concatenated, at ``rms``. Returns (audio, files)."""
+    rng = np.random.default_rng(seed + 7_000)
+    files = noise_files()
+    each = int(round(seconds * SR / len(files)))
+    parts = []
+    for rel in files:
+        x = load_noise(rel)
+        if len(x) < each:
+            x = np.tile(x, -(-each // len(x)))
+        start = int(rng.integers(0, len(x) - each + 1))
+        parts.append(x[start: start + each])
+    return (np.concatenate(parts) * np.float32(rms)).astype(np.float32), list(files)
+
+
+# ----------------------------------------------------------------------------- messages
+def test_messages(n: int, seed: int = 0, distinct: bool = True) -> list[str]:
+    """``n`` messages (text) drawn from the held-out corpus split, seeded."""
+    from exporter.corpus import build_corpus
+
+    test = build_corpus()["test"]
+    rng = np.random.default_rng(seed)
+    out: list[str] = []
+    seen: set[str] = set()
+    for i in rng.permutation(len(test)):
+        text = vocab.decode(test[int(i)])
+        if distinct and text in seen:
+            continue
+        seen.add(text)
+        out.append(text)
+        if len(out) == n:
+            return out
+    if len(out) < n:   # more than the split holds: allow repeats
+        out += [out[i % len(out)] for i in range(n - len(out))]
+    return out
+
+
+# ----------------------------------------------------------------------------- channel
+@dataclass(frozen=True)
+class Condition:
+    name: str
+    snr_db: float | None = None
+    noise: str = "mixed"          # "mixed" (white+pink+brown) or "real" (realdata/noise)
+    room: bool = False            # convolve each transmission with a realdata RIR
+    drift: float = 0.0            # receiver clock (1 + drift) x the sender's
+    clip: float | None = None     # hard clip level (the token audio peaks at 0.9)
+
+    def describe(self) -> str:
+        bits = []
+        if self.room:
+            bits.append("measured rooms")
+        if self.clip is not None:
+            bits.append(f"hard clip {self.clip:g}")
+        if self.drift:
+            bits.append(f"drift {self.drift:+.0%}")
+        if self.snr_db is not None:
+            bits.append(f"{self.noise} noise {self.snr_db:g} dB")
+        return ", ".join(bits) or "clean"
+
+
+CONDITIONS: dict[str, Condition] = {c.name: c for c in [
+    Condition("mixed_0dB", snr_db=0.0),
+    Condition("mixed_5dB", snr_db=5.0),
+    Condition("room_real_10dB", snr_db=10.0, noise="real", room=True),
+    Condition("drift+2%", snr_db=10.0, drift=0.02),
+    Condition("drift-2%", snr_db=10.0, drift=-0.02),
+    Condition("clip", snr_db=10.0, clip=0.25),
+]}
+
+
+@dataclass
+class Sent:
+    text: str
+    chirp_s: float                # chirp start in the received stream (drift applied)
+    end_s: float                  # end of the tokens in the received stream
+    rir: str | None = None
+
+
+@dataclass
+class Stream:
+    wav: np.ndarray
+    sent: list[Sent]
+    condition: Condition
+    seed: int
+    sources: list[str] = field(default_factory=list)   # realdata files used
+
+    @property
+    def seconds(self) -> float:
+        return len(self.wav) / SR
+
+
+class Synth:
+    """Transmitter front with a cache: each distinct text is synthesised once."""
+
+    def __init__(self, tx: Any) -> None:
+        self.tx = tx
+        self._cache: dict[str, tuple[np.ndarray, int]] = {}
+
+    def __call__(self, text: str) -> tuple[np.ndarray, int]:
+        """(transmission audio, samples from its start to the end of its tokens)."""
+        hit = self._cache.get(text)
+        if hit is None:
+            wav = self.tx.synthesize(text)
+            end = len(wav) - int(round(0.15 * SR))       # the transmission's 0.15 s tail
+            hit = (wav, end)
+            self._cache[text] = hit
+        return hit
+
+
+def build_stream(synth: Synth, texts: Sequence[str], cond: Condition, seed: int = 0) -> Stream:
+    """Clean transmissions with random gaps -> the condition's channel."""
+    from exporter import channel as ch
+
+    # Seeded per (seed, condition name): the same stream every run and process.
+    rng = np.random.default_rng([seed, *cond.name.encode()])
+    rooms = list(rir_files()) if cond.room else []
+    pieces: list[tuple[int, np.ndarray]] = []
+    sent: list[Sent] = []
+    pos = int(LEAD_IN_S * SR)
+    off = int(round(FRAME.lead_s * SR))       # transmission start -> chirp start
+    for k, text in enumerate(texts):
+        wav, end = synth(text)
+        rir = None
+        if cond.clip is not None:
+            wav = ch.hard_clip(wav, cond.clip)
+        if rooms:
+            rir = rooms[k % len(rooms)]
+            wav = _fftconv(wav, load_rir(rir))
+        pieces.append((pos, wav))
+        sent.append(Sent(text, (pos + off) / SR, (pos + end) / SR, rir))
+        pos += (end + int(round(0.15 * SR))) + int(round(rng.uniform(*GAP_S) * SR))
+    total = max(pos, max(p + len(w) for p, w in pieces)) + int(RUN_OUT_S * SR)
+    x = np.zeros(total, np.float32)
+    for p, w in pieces:
+        x[p: p + len(w)] += w
+    if cond.drift:
+        x = ch.drift(x, cond.drift)
+        for s in sent:
+            s.chirp_s *= 1.0 + cond.drift
+            s.end_s *= 1.0 + cond.drift
+    sources = sorted({s.rir for s in sent if s.rir})
+    if cond.snr_db is not None:
+        ps = ch.active_power(x)
+        if cond.noise == "real":
+            loop = NoiseLoop(rng)
+            noise = loop.read(len(x))
+            sources += sorted(loop.used)
+        else:
+            noise = ch.colored_noise(len(x), "mixed", rng)
+        x = (x + noise * np.float32(np.sqrt(ps / 10 ** (cond.snr_db / 10)))).astype(np.float32)
+    return Stream(x, sent, cond, seed, sources)
+
+
+def _fftconv(x: np.ndarray, h: np.ndarray) -> np.ndarray:
+    from scipy import signal
+
+    return signal.fftconvolve(x, h).astype(np.float32)   # full length: the tail rings on
+
+
+# ----------------------------------------------------------------------------- receive
+@dataclass
+class Received:
+    text: str
+    valid: bool
+    start_s: float
+    end_s: float
+    at_s: float                   # stream time when feed()/flush() returned it
+    confidence: float
+
+    @classmethod
+    def of(cls, m: Any, at_s: float) -> "Received":
+        return cls(m.text, bool(m.valid), float(m.start_s), float(m.end_s), float(at_s),
+                   float(m.confidence))
+
+
+def receive(rx: Any, wav: np.ndarray, chunk_s: float = CHUNK_S) -> list[Received]:
+    """Feed ``wav`` in ``chunk_s`` chunks, then flush; every message with its time."""
+    step = max(1, int(round(chunk_s * SR)))
+    out: list[Received] = []
+    for i in range(0, len(wav), step):
+        msgs = rx.feed(wav[i: i + step])
+        if msgs:
+            t = rx.time_s
+            out += [Received.of(m, t) for m in msgs]
+    t = rx.time_s
+    out += [Received.of(m, t) for m in rx.flush()]
+    return out
+
+
+@dataclass
+class Score:
+    n: int
+    em: int = 0
+    wrong_valid: int = 0
+    duplicates: int = 0
+    misplaced: int = 0            # right text, but nowhere near that message (should be 0)
+    invalid: int = 0
+    latencies: list[float] = field(default_factory=list)
+    missed: list[str] = field(default_factory=list)
+    wrong: list[str] = field(default_factory=list)
+
+    @property
+    def em_rate(self) -> float:
+        return self.em / self.n if self.n else 0.0
+
+    @property
+    def wrong_rate(self) -> float:
+        return self.wrong_valid / self.n if self.n else 0.0
+
+    def latency(self, q: float) -> float | None:
+        return float(np.percentile(self.latencies, q)) if self.latencies else None
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d.pop("latencies")
+        d.update(em_rate=self.em_rate, wrong_rate=self.wrong_rate,
+                 latency_p50_s=self.latency(50), latency_p95_s=self.latency(95))
+        return d
+
+
+def score(sent: Sequence[Sent], received: Iterable[Received], tol_s: float = MATCH_TOL_S) -> Score:
+    """Match valid messages to sent ones by text, then by chirp time."""
+    sc = Score(n=len(sent))
+    by_text: dict[str, list[int]] = {}
+    for i, s in enumerate(sent):
+        by_text.setdefault(s.text, []).append(i)
+    got: set[int] = set()
+    for r in received:
+        if not r.valid:
+            sc.invalid += 1
+            continue
+        cands = by_text.get(r.text)
+        if not cands:
+            sc.wrong_valid += 1
+            sc.wrong.append(r.text)
+            continue
+        i = min(cands, key=lambda j: abs(sent[j].chirp_s - r.start_s))
+        if abs(sent[i].chirp_s - r.start_s) > tol_s:
+            sc.misplaced += 1
+            continue
+        if i in got:
+            sc.duplicates += 1
+            continue
+        got.add(i)
+        sc.em += 1
+        sc.latencies.append(r.at_s - sent[i].end_s)
+    sc.missed = [s.text for i, s in enumerate(sent) if i not in got]
+    return sc
+
+
+# ----------------------------------------------------------------------------- running
+def load_bundle(models_dir: str | None = None, threads: int = 1) -> Any:
+    from edge_runtime.inference import ModelBundle
+
+    return ModelBundle.load(models_dir, threads=threads)
+
+
+def run_condition(bundle: Any, synth: Synth, texts: Sequence[str], cond: Condition,
+                  seed: int = 0) -> dict:
+    from edge_runtime import Receiver
+
+    stream = build_stream(synth, texts, cond, seed)
+    rx = Receiver(bundle=bundle)
+    t0 = time.perf_counter()
+    got = receive(rx, stream.wav)
+    wall = time.perf_counter() - t0
+    sc = score(stream.sent, got)
+    res = dict(condition=cond.name, describe=cond.describe(), stream_s=stream.seconds,
+               rx_wall_s=wall, rtf=wall / stream.seconds, stats=dict(rx.stats),
+               sources=stream.sources, **sc.to_dict())
+    if cond.room:   # per room
+        per: dict[str, list[int]] = {}
+        hit = {s.text for s in stream.sent} - set(sc.missed)
+        for s in stream.sent:
+            per.setdefault(Path(s.rir or "").stem, []).append(int(s.text in hit))
+        res["per_room_em"] = {k: float(np.mean(v)) for k, v in per.items()}
+    return res
+
+
+def run_noise_only(bundle: Any, seconds: float = 60.0, seed: int = 0) -> dict:
+    from edge_runtime import Receiver
+
+    wav, files = noise_only(seconds, seed)
+    rx = Receiver(bundle=bundle)
+    got = receive(rx, wav)
+    return dict(condition="noise_only", stream_s=len(wav) / SR, files=files,
+                valid=sum(r.valid for r in got), invalid=sum(not r.valid for r in got),
+                valid_texts=[r.text for r in got if r.valid], stats=dict(rx.stats))
+
+
+def run_all(n: int = 100, seed: int = 0, models_dir: str | None = None,
+            conditions: Sequence[str] | None = None, noise_s: float = 60.0,
+            bundle: Any = None, log: Any = None) -> dict:
+    from edge_runtime import Transmitter
+
+    bundle = bundle if bundle is not None else load_bundle(models_dir)
+    synth = Synth(Transmitter(bundle=bundle))
+    texts = test_messages(n, seed)
+    names = list(conditions or CONDITIONS)
+    results = []
+    for name in names:
+        t0 = time.perf_counter()
+        r = run_condition(bundle, synth, texts, CONDITIONS[name], seed)
+        results.append(r)
+        if log:
+            log(f"  {name}: EM {r['em_rate']:.1%}, wrong-valid {r['wrong_valid']}, "
+                f"{time.perf_counter() - t0:.0f} s")
+    noise = run_noise_only(bundle, noise_s, seed) if noise_s > 0 else None
+    models = getattr(bundle, "manifest", {}) or {}
+    return dict(n=n, seed=seed, models=str(getattr(bundle, "models_dir", "")),
+                checkpoint=(models.get("checkpoint") or {}), conditions=results, noise=noise)
+
+
+# ----------------------------------------------------------------------------- report
+def _pct(x: float) -> str:
+    return f"{100 * x:6.1f}%"
+
+
+def format_report(res: dict) -> str:
+    lines = []
+    ck = res.get("checkpoint") or {}
+    lines.append(f"Artoo streams: {res['n']} messages per condition, seed {res['seed']}, "
+                 f"models {res['models']} (checkpoint step {ck.get('step', '?')})")
+    hdr = (f"{'condition':<16} {'channel':<38} {'N':>4} {'EM':>7} {'wrong':>7} {'dup':>4} "
+           f"{'invalid':>7} {'lat p50':>8} {'lat p95':>8} {'RTF':>6}")
+    lines += [hdr, "-" * len(hdr)]
+    for r in res["conditions"]:
+        p50 = "-" if r["latency_p50_s"] is None else f"{r['latency_p50_s']:.2f} s"
+        p95 = "-" if r["latency_p95_s"] is None else f"{r['latency_p95_s']:.2f} s"
+        lines.append(f"{r['condition']:<16} {r['describe']:<38} {r['n']:>4} {_pct(r['em_rate']):>7} "
+                     f"{_pct(r['wrong_rate']):>7} {r['duplicates']:>4} {r['invalid']:>7} "
+                     f"{p50:>8} {p95:>8} {r['rtf']:>6.3f}")
+    for r in res["conditions"]:
+        if "per_room_em" in r:
+            rooms = ", ".join(f"{k.replace('rir_', '')} {100 * v:.0f}%" for k, v in r["per_room_em"].items())
+            lines.append(f"  {r['condition']} per room: {rooms}")
+    noise = res.get("noise")
+    if noise:
+        lines.append(f"{'noise_only':<16} {'real noise alone (12 recordings)':<38} "
+                     f"{noise['stream_s']:>3.0f}s  valid {noise['valid']}, invalid {noise['invalid']}, "
+                     f"detections {noise['stats']['detections']}")
+    lines.append("")
+    lines.append("targets:")
+    by = {r["condition"]: r for r in res["conditions"]}
+    if "mixed_5dB" in by:
+        em = by["mixed_5dB"]["em_rate"]
+        lines.append(f"  EM at 5 dB mixed noise     >= 95%   {_pct(em).strip():>7}  "
+                     f"{'PASS' if em >= TARGETS['em_5db'] else 'MISS'}")
+    worst = max((r["wrong_rate"] for r in res["conditions"]), default=0.0)
+    total_wrong = sum(r["wrong_valid"] for r in res["conditions"])
+    total_n = sum(r["n"] for r in res["conditions"])
+    lines.append(f"  wrong-valid (worst cond.)  <= 0.5%  {_pct(worst).strip():>7}  "
+                 f"{'PASS' if worst <= TARGETS['wrong_valid'] else 'MISS'}   "
+                 f"(all conditions: {total_wrong} / {total_n})")
+    if noise:
+        lines.append(f"  valid from {noise['stream_s']:.0f} s of noise    == 0     {noise['valid']:>7}  "
+                     f"{'PASS' if noise['valid'] == 0 else 'MISS'}")
+    wrong = [(r["condition"], w) for r in res["conditions"] for w in r["wrong"]]
+    if wrong:
+        lines.append("wrong valid messages: " + "; ".join(f"[{c}] {w!r}" for c, w in wrong[:20]))
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="bench_streams", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--n", type=int, default=100, help="messages per condition (default 100)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--models", default=None, help="models directory (default: $ARTOO_MODELS or models/)")
+    ap.add_argument("--conditions", default=None,
+                    help="comma-separated subset of: " + ", ".join(CONDITIONS))
+    ap.add_argument("--noise-s", type=float, default=60.0, help="seconds of noise alone (0: skip)")
+    ap.add_argument("--json", metavar="FILE", help="also write the full results as JSON")
+    ap.add_argument("-q", "--quiet", action="store_true")
+    a = ap.parse_args(argv)
+    conds = [c.strip() for c in a.conditions.split(",")] if a.conditions else None
+    for c in conds or []:
+        if c not in CONDITIONS:
+            ap.error(f"unknown condition {c!r}; choose from {', '.join(CONDITIONS)}")
+    log = None if a.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
+    t0 = time.perf_counter()
+    res = run_all(a.n, a.seed, a.models, conds, a.noise_s, log=log)
+    res["wall_s"] = time.perf_counter() - t0
+    print(format_report(res))
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

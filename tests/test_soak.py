@@ -1,0 +1,39 @@
+"""Soak (benchmarks/soak.py): real noise at 10 dB with messages spread through it,
+fed to the streaming Receiver in 0.1 s chunks, faster than real time. Criteria:
+no wrong message reported valid, >= 99 % of the messages received, resident
+memory growing <= 10 MB from the first minute to the last, no valid message
+from noise alone. CI runs 5 minutes (25 messages); the full hour (300 messages)
+is marked slow (`pytest -m slow tests/test_soak.py`, or
+`python benchmarks/soak.py`). Needs the exported models.
+"""
+from __future__ import annotations
+
+import pytest
+
+from benchmarks import soak
+from edge_runtime.inference import resolve_models_dir
+
+pytestmark = pytest.mark.skipif(not (resolve_models_dir() / "artoo.json").is_file(),
+                                reason=f"no exported models in {resolve_models_dir()} (run artoo-export)")
+
+
+def _check(res: dict) -> None:
+    report = soak.format_report(res)
+    assert res["wrong_valid"] == 0, report
+    assert res["noise_valid"] == 0, report
+    assert res["received_rate"] >= 0.99, report
+    assert res["rss_growth_mb"] <= 10.0, report
+    assert res["stats"]["late"] == 0, report
+
+
+def test_soak_5_minutes():
+    from benchmarks.streams import load_bundle
+
+    _check(soak.run_soak(load_bundle(), minutes=5, n_messages=25, snr_db=10.0, seed=0))
+
+
+@pytest.mark.slow
+def test_soak_one_hour():
+    from benchmarks.streams import load_bundle
+
+    _check(soak.run_soak(load_bundle(), minutes=60, n_messages=300, snr_db=10.0, seed=0))

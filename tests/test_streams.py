@@ -1,0 +1,106 @@
+"""benchmarks/streams.py: the stream builder and scorer (always, with the
+test_runtime PS stand-in bundle), and a small CI version of the stream
+benchmark with the exported models (skipped when models/artoo.json is absent):
+10 messages at 5 dB mixed noise must give no wrong valid message and >= 80 %
+exact matches (loose: `python benchmarks/bench_streams.py` reports the real
+figure against the 95 % target), and 10 s of real noise alone no valid message.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from benchmarks import streams as S
+from edge_runtime import preamble
+from edge_runtime.inference import resolve_models_dir
+
+needs_models = pytest.mark.skipif(not (resolve_models_dir() / "artoo.json").is_file(),
+                                  reason=f"no exported models in {resolve_models_dir()} (run artoo-export)")
+
+
+# ----------------------------------------------------------------------------- plumbing
+@pytest.fixture(scope="module")
+def ps_synth():
+    from test_runtime import PSBundle   # tests/ is on sys.path under pytest
+
+    from edge_runtime import Transmitter
+
+    return S.Synth(Transmitter(bundle=PSBundle()))
+
+
+def test_messages_are_seeded_distinct_test_split():
+    a, b = S.test_messages(30, seed=3), S.test_messages(30, seed=3)
+    assert a == b and len(set(a)) == 30 and S.test_messages(30, seed=4) != a
+
+
+def test_noise_loop_is_chunk_size_independent():
+    a = S.NoiseLoop(np.random.default_rng(5)).read(16000 * 70)
+    loop = S.NoiseLoop(np.random.default_rng(5))
+    sizes = [1, 3, 1600, 250_000] + [16000] * 50
+    b = np.concatenate([loop.read(k) for k in sizes] + [loop.read(len(a) - sum(sizes))])
+    np.testing.assert_array_equal(a, b)
+    assert 0.9 < np.std(a) < 1.1 and np.all(np.isfinite(a))
+
+
+@pytest.mark.parametrize("name", ["mixed_5dB", "drift+2%", "drift-2%", "room_real_10dB", "clip"])
+def test_stream_places_chirps_where_it_says(ps_synth, name):
+    texts = S.test_messages(4, seed=1)
+    st = S.build_stream(ps_synth, texts, S.CONDITIONS[name], seed=1)
+    st2 = S.build_stream(ps_synth, texts, S.CONDITIONS[name], seed=1)
+    np.testing.assert_array_equal(st.wav, st2.wav)            # seeded
+    assert st.wav.dtype == np.float32 and np.all(np.isfinite(st.wav))
+    # every sent chirp is where the stream says (a low threshold: a measured
+    # room can push a chirp's score below the detector's 0.3)
+    found = [d.chirp_start / S.SR for d in preamble.find_preambles(st.wav, threshold=0.15)]
+    for s in st.sent:
+        assert min(abs(s.chirp_s - f) for f in found) < 0.01, (s.chirp_s, found)
+    if not S.CONDITIONS[name].room:
+        assert len(preamble.find_preambles(st.wav)) == len(texts)
+    gaps = [b.chirp_s - a.end_s for a, b in zip(st.sent, st.sent[1:])]
+    k = 1.0 + S.CONDITIONS[name].drift
+    assert all(0.3 * k <= g <= (2.0 + 0.4) * k for g in gaps), gaps   # + tail and lead
+    if name.startswith("room"):
+        assert all(s.rir for s in st.sent) and any(src.startswith("noise/") for src in st.sources)
+
+
+def test_score_counts():
+    sent = [S.Sent("a", 1.0, 2.0), S.Sent("b", 5.0, 6.0), S.Sent("c", 9.0, 10.0)]
+    R = lambda t, v, s, at=0.0: S.Received(t, v, s, s + 1, at, 0.9)  # noqa: E731
+    got = [R("a", True, 1.01, 2.3), R("a", True, 1.02, 2.5), R("x", True, 5.0), R("b", False, 5.0),
+           R("c", True, 3.0)]
+    sc = S.score(sent, got)
+    assert (sc.em, sc.duplicates, sc.wrong_valid, sc.invalid, sc.misplaced) == (1, 1, 1, 1, 1)
+    assert sc.missed == ["b", "c"] and sc.latencies == [pytest.approx(0.3)]
+
+
+def test_noise_only_uses_every_recording():
+    wav, files = S.noise_only(12.0, seed=0)
+    assert len(wav) == 12 * S.SR and len(files) == len(S.noise_files()) == 12
+
+
+# ----------------------------------------------------------------------------- with models
+@pytest.fixture(scope="module")
+def bundle():
+    return S.load_bundle()
+
+
+@needs_models
+def test_stream_5db_small(bundle):
+    from edge_runtime import Receiver, Transmitter
+
+    texts = S.test_messages(10, seed=11)
+    st = S.build_stream(S.Synth(Transmitter(bundle=bundle)), texts, S.CONDITIONS["mixed_5dB"], seed=11)
+    rx = Receiver(bundle=bundle)
+    sc = S.score(st.sent, S.receive(rx, st.wav))
+    assert sc.wrong_valid == 0 and sc.misplaced == 0, sc.wrong
+    assert sc.em >= 8, f"EM {sc.em}/10 at 5 dB; missed {sc.missed}"
+    assert rx.stats["late"] == 0
+
+
+@needs_models
+def test_real_noise_alone_gives_nothing_valid(bundle):
+    from edge_runtime import Receiver
+
+    wav, _ = S.noise_only(10.0, seed=11)
+    got = S.receive(Receiver(bundle=bundle), wav)
+    assert not [r.text for r in got if r.valid]
