@@ -41,7 +41,7 @@ def _batches(msgs: list[list[int]], batch: int, rng: np.random.Generator, framed
         yield torch.tensor([group[i] for i in pick])
 
 
-def calibrate(tts: TTS, msgs: list[list[int]], steps: int = 600, batch: int = 32, seed: int = 0) -> dict:
+def calibrate(tts: TTS, msgs: list[list[int]], steps: int = 2000, batch: int = 32, seed: int = 0) -> dict:
     """Fit tts.duration in place; returns the rounded-duration histogram after."""
     from .train import framed  # the same framing the networks were trained on
 
@@ -54,6 +54,10 @@ def calibrate(tts: TTS, msgs: list[list[int]], steps: int = 600, batch: int = 32
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
     it = _batches(msgs, batch, rng, framed)
     for step in range(steps):
+        if step == steps // 2:
+            # Second half in eval mode: BatchNorm frozen at its running
+            # statistics, so what is fitted is exactly what the device computes.
+            tts.duration.eval()
         tok = next(it)
         with torch.no_grad():
             h, _ = tts.encode(tok)
@@ -79,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m exporter.durations", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", type=Path, required=True)
     ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--steps", type=int, default=600)
+    ap.add_argument("--steps", type=int, default=2000)
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     st = torch.load(a.checkpoint, map_location="cpu", weights_only=False)

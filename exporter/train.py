@@ -263,7 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ckpt-every", type=int, default=100)
     p.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
     p.add_argument("--workers", type=int, default=1, help="data worker processes (0 = build batches inline)")
-    p.add_argument("--calibrate-steps", type=int, default=600, help="duration-predictor calibration steps after training (0 = skip)")
+    p.add_argument("--calibrate-steps", type=int, default=2000, help="duration-predictor calibration steps after training (0 = skip)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
