@@ -88,6 +88,16 @@ def exp_rir(rt60: float, delay_s: float = 0.02, drr_db: float = 0.0, rng: np.ran
     return tail.astype(np.float32)
 
 
+def echo_rir(decay: float = 0.4, delay_s: float = 0.02, n_echoes: int = 12) -> np.ndarray:
+    """Echo-train reading of the paper's 'exponential decay (tau=0.4, 20 ms
+    delay)': reflections every delay_s, each decay times the previous one
+    (-8 dB per 20 ms, an RT60 of about 0.15 s)."""
+    step = int(round(delay_s * SR))
+    h = np.zeros(step * n_echoes + 1, np.float32)
+    h[:: step] = decay ** np.arange(n_echoes + 1)
+    return h
+
+
 def convolve(x: np.ndarray, h: np.ndarray) -> np.ndarray:
     """Convolve and keep the input length (the tail past the end is dropped)."""
     return signal.fftconvolve(x, h)[: len(x)].astype(np.float32)

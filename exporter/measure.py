@@ -33,8 +33,8 @@ from . import channel as ch
 from .corpus import build_corpus
 from .metrics import corpus_cer
 
-PAPER_TTS_WAV = {"clean": 0.6, "noise_5dB": 3.1, "noise_0dB": 8.3, "reverb": 1.4, "clip_0.5": 2.1, "drift_1pct": 1.8, "combined": 12.6}
-PAPER_PS_WAV = {"clean": None, "noise_5dB": 8.7, "noise_0dB": 22.4, "reverb": 18.6, "clip_0.5": 31.2, "drift_1pct": 14.9, "combined": 54.3}
+PAPER_TTS_WAV = {"clean": 0.6, "noise_5dB": 3.1, "noise_0dB": 8.3, "reverb": 1.4, "reverb_rt60_0.4s": 1.4, "clip_0.5": 2.1, "drift_1pct": 1.8, "combined": 12.6}
+PAPER_PS_WAV = {"clean": None, "noise_5dB": 8.7, "noise_0dB": 22.4, "reverb": 18.6, "reverb_rt60_0.4s": 18.6, "clip_0.5": 31.2, "drift_1pct": 14.9, "combined": 54.3}
 
 Channel = Callable[[np.ndarray, np.random.Generator, int], tuple[np.ndarray, float]]
 
@@ -44,6 +44,13 @@ def _noise(snr: float) -> Channel:
 
 
 def _reverb(x, rng, i):
+    """The paper's reverb read as an echo train: x40% every 20 ms."""
+    return ch.convolve(x, ch.echo_rir(0.4, 0.02)), 0.0
+
+
+def _reverb_rt60(x, rng, i):
+    """A harsher reading: exponentially decaying diffuse tail, RT60 0.4 s,
+    20 ms pre-delay, as much reflected energy as direct."""
     return ch.convolve(x, ch.exp_rir(0.4, delay_s=0.02, rng=rng)), 0.0
 
 
@@ -72,6 +79,7 @@ ROWS: dict[str, Channel] = {
     "noise_5dB": _noise(5.0),
     "noise_0dB": _noise(0.0),
     "reverb": _reverb,
+    "reverb_rt60_0.4s": _reverb_rt60,
     "clip_0.5": _clip,
     "drift_1pct": _drift,
     "combined": _combined,
