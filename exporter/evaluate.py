@@ -156,7 +156,7 @@ PAPER = {
         "artoo_tts_wav": (0.6, 91), "detached_tts_mel": (42.1, 3), "detached_tts_wav": (56.8, 1),
     },
     "e6": {  # tab:channel: TTS_WAV PS_WAV
-        "mixed_5": (3.1, 8.7), "mixed_0": (8.3, 22.4), "reverb": (1.4, 18.6),
+        "mixed_5": (3.1, 8.7), "mixed_0": (8.3, 22.4), "reverb": (1.4, 18.6), "reverb_rt60": (1.4, 18.6),
         "clip_0.5": (2.1, 31.2), "drift_1pct": (1.8, 14.9), "combined": (12.6, 54.3),
     },
     "e7": {  # tab:latency: params, size, latency
@@ -189,7 +189,8 @@ E2_CONDS = [Cond("white_5", "Gaussian", 5.0, "white"), Cond("pink_5", "Pink", 5.
             Cond("brown_5", "Brown", 5.0, "brown"), Cond("real_5", "Real noise", 5.0, "real")]
 E3_COND = _snr_cond(5.0)
 E6_BASE = [Cond("mixed_5", "Noise (5 dB)", 5.0), Cond("mixed_0", "Noise (0 dB)", 0.0),
-           Cond("reverb", "Reverb (exp. decay, τ=0.4, 20 ms)", effect="reverb"),
+           Cond("reverb", "Reverb (echo train ×0.4 per 20 ms)", effect="reverb"),
+           Cond("reverb_rt60", "Reverb (diffuse tail, RT60 0.4 s, 20 ms)", effect="reverb_rt60_0.4s"),
            Cond("clip_0.5", "Clipping (±0.5)", effect="clip_0.5"),
            Cond("drift_1pct", "Resample drift (±1%)", effect="drift_1pct"),
            Cond("combined", "Combined", effect="combined")]
