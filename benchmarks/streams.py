@@ -12,8 +12,10 @@ channel condition (``CONDITIONS``):
 
 * ``mixed 0 dB`` / ``mixed 5 dB``: white+pink+brown noise;
 * ``room + real 10 dB``: every transmission convolved with a measured room
-  impulse response (``realdata/rir``, cycled over the 6 rooms) plus real noise
-  (``realdata/noise``, all 12 recordings looped, each at unit power) at 10 dB;
+  impulse response (``realdata/rir``, cycled over the 6 rooms; the reverberant
+  transmission scaled back to the dry one's active power, so the SNR holds per
+  message), plus real noise (``realdata/noise``, all 12 recordings looped, each
+  at unit power) at 10 dB;
 * ``drift +2%`` / ``drift -2%``: the receiver's clock 2 % fast / slow, plus mixed
   noise at 10 dB;
 * ``hard clip``: the speaker hard-clips at 0.25 (peak 0.9 before), plus mixed
@@ -191,11 +193,16 @@ def noise_only(seconds: float = 60.0, seed: int = 0, rms: float = 0.1) -> tuple[
 
 
 # ----------------------------------------------------------------------------- messages
-def test_messages(n: int, seed: int = 0, distinct: bool = True) -> list[str]:
-    """``n`` messages (text) drawn from the held-out corpus split, seeded."""
+@lru_cache(maxsize=1)
+def _test_split() -> tuple[tuple[int, ...], ...]:
     from exporter.corpus import build_corpus
 
-    test = build_corpus()["test"]
+    return tuple(tuple(m) for m in build_corpus()["test"])
+
+
+def test_messages(n: int, seed: int = 0, distinct: bool = True) -> list[str]:
+    """``n`` messages (text) drawn from the held-out corpus split, seeded."""
+    test = _test_split()
     rng = np.random.default_rng(seed)
     out: list[str] = []
     seen: set[str] = set()
@@ -302,7 +309,11 @@ def build_stream(synth: Synth, texts: Sequence[str], cond: Condition, seed: int 
             wav = ch.hard_clip(wav, cond.clip)
         if rooms:
             rir = rooms[k % len(rooms)]
+            dry = ch.active_power(wav)
             wav = _fftconv(wav, load_rir(rir))
+            # Every reverberant transmission at the dry one's active power, so the
+            # SNR holds per message whatever the room's gain.
+            wav = wav * np.float32(np.sqrt(dry / max(ch.active_power(wav), 1e-20)))
         pieces.append((pos, wav))
         sent.append(Sent(text, (pos + off) / SR, (pos + end) / SR, rir))
         pos += (end + int(round(0.15 * SR))) + int(round(rng.uniform(*GAP_S) * SR))
@@ -544,7 +555,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--models", default=None, help="models directory (default: $ARTOO_MODELS or models/)")
     ap.add_argument("--conditions", default=None,
-                    help="comma-separated subset of: " + ", ".join(CONDITIONS))
+                    help="comma-separated subset of: " + ", ".join(CONDITIONS).replace("%", "%%"))
     ap.add_argument("--noise-s", type=float, default=60.0, help="seconds of noise alone (0: skip)")
     ap.add_argument("--json", metavar="FILE", help="also write the full results as JSON")
     ap.add_argument("-q", "--quiet", action="store_true")
