@@ -192,6 +192,9 @@ def _downmix(x: np.ndarray) -> np.ndarray:
     return mono
 
 
+MIN_RATE, MAX_RATE = 1_000, 768_000
+
+
 def load_wav(path: str | os.PathLike, sample_rate: int = AUDIO.sample_rate) -> np.ndarray:
     """Read an audio file as float32 mono at ``sample_rate``.
 
@@ -219,6 +222,10 @@ def load_wav(path: str | os.PathLike, sample_rate: int = AUDIO.sample_rate) -> n
         raise AudioIOError(f"{p}: contains no audio (0 frames)")
     if data.shape[1] == 0 or sr_in <= 0:
         raise AudioIOError(f"{p}: invalid audio header ({data.shape[1]} channels, {sr_in} Hz)")
+    # Found by fuzzing: a header claiming 2**31-1 Hz made the resampler ask for
+    # a 34M-tap filter (MemoryError). Real recordings are 1 kHz..768 kHz.
+    if not MIN_RATE <= sr_in <= MAX_RATE:
+        raise AudioIOError(f"{p}: unsupported sample rate {sr_in} Hz (expected {MIN_RATE}..{MAX_RATE})")
     mono = _downmix(data)
     if not np.all(np.isfinite(mono)):   # float files can carry NaN/inf; never pass them on
         mono = np.nan_to_num(mono, nan=0.0, posinf=1.0, neginf=-1.0)

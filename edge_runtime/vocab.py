@@ -80,7 +80,16 @@ def encode(text: str, *, strict: bool = True) -> list[int]:
                 ids.append(SPACE)
             i += 1
             continue
-        for c in _fold(ch):
+        folded = _fold(ch)
+        if folded and not folded.strip():
+            # A spacing diacritic ('´', '¨', '¯') NFKD-folds to a space plus a
+            # combining mark: it is not text we can say, so it is refused.
+            bad.append(ch)
+            if not strict:
+                ids.append(UNK)
+            i += 1
+            continue
+        for c in folded:
             tid = TOKEN_TO_ID.get(c)
             if tid is None or tid < SPACE or tid == UNK or tid >= FIRST_RESERVED:
                 bad.append(ch)

@@ -99,13 +99,14 @@ def test_encode_lenient_never_raises_and_agrees_with_strict(text):
         assert vocab.encode(text) == ids
 
 
-@pytest.mark.xfail(strict=True, reason="vocab.encode: a spacing diacritic NFKD-folds to ' ' + a combining "
-                   "mark and the space is appended as a token, bypassing whitespace collapsing")
 @pytest.mark.parametrize("text", ["\u00af0", "a \u00b4b", "a\u00a8\u00a8b"])
-def test_spacing_diacritics_follow_the_whitespace_rule(text):
-    """Found by fuzzing: '¯0' -> [' ', '0'] (a leading space) and 'a ´b' -> 'a', ' ', ' ', 'b'."""
-    ids = vocab.encode(text)
-    assert ids[0] != vocab.SPACE and all(not (a == b == vocab.SPACE) for a, b in zip(ids, ids[1:]))
+def test_spacing_diacritics_are_refused_not_spoken_as_spaces(text):
+    """Found by fuzzing: '¯0' used to encode as [' ', '0'] (a leading space)."""
+    with pytest.raises(vocab.VocabError):
+        vocab.encode(text)
+    ids = vocab.encode(text, strict=False)
+    assert vocab.UNK in ids and (not ids or ids[0] != vocab.SPACE)
+    assert all(not (a == b == vocab.SPACE) for a, b in zip(ids, ids[1:]))
 
 
 @_settings(400)
@@ -218,15 +219,15 @@ def test_load_wav_mangled_headers(wav_dir, data, cut, junk):
     _load(wav_dir, (data[: max(12, len(data) - cut)] if cut else data) + junk)
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, raises=MemoryError,
-                   reason="load_wav resamples from any header rate: 2**31-1 Hz builds a "
-                          "~34M-tap filter and then asks for 32 GiB (MemoryError, not AudioIOError)")
 def test_load_wav_absurd_sample_rate(wav_dir):
-    """Found by fuzzing: a 2 kB WAV whose header claims 2**31-1 Hz. Costs ~20 s
-    and ~3 GB before it fails, hence slow."""
+    """Found by fuzzing: a 2 kB WAV whose header claims 2**31-1 Hz used to
+    end in MemoryError; now it is a one-line AudioIOError."""
     body = bytes(range(256)) * 8
-    _load(wav_dir, riff(1, 1, 2**31 - 1, 16, body))
+    path = os.path.join(wav_dir, "absurd.wav")
+    with open(path, "wb") as f:
+        f.write(riff(1, 1, 2**31 - 1, 16, body))
+    with pytest.raises(AudioIOError, match="unsupported sample rate"):
+        load_wav(path)
 
 
 # ------------------------------------------------------------------------------ receiver
