@@ -81,6 +81,7 @@ def bench_tx(bundle, runs: int) -> dict:
     mel = bundle.tts_mel(seg)
     audio = vocode(mel, n_iter=tx.gl_iters)
     res = dict(text=TEXT20, tokens=len(ids), segment_tokens=len(seg), mel_frames=int(mel.shape[0]),
+               gl_iters=tx.gl_iters,
                audio_s=len(tx.synthesize(TEXT20)) / SR)
     res["total"] = _stats(timed(lambda: tx.synthesize(TEXT20), runs))
     res["tokenise"] = _stats(timed(lambda: tx.segments(tx.encode(TEXT20), msg_id=7), runs))
@@ -150,10 +151,15 @@ def make_stream(bundle, seconds: float = 60.0, seed: int = 0) -> tuple[np.ndarra
     return x, n
 
 
+RX_CMD: list[str] | None = None      # --rx-cmd: e.g. an installed `artoo-rx`
+
+
 def rx_command() -> tuple[list[str], str]:
-    exe = shutil.which("artoo-rx")
-    if exe:
-        return [exe], "artoo-rx"
+    """artoo-rx of this checkout (`python -m edge_runtime.cli_rx`, what the
+    artoo-rx entry point runs), unless --rx-cmd names another."""
+    if RX_CMD:
+        exe = shutil.which(RX_CMD[0]) or RX_CMD[0]
+        return [exe, *RX_CMD[1:]], " ".join(RX_CMD)
     return [sys.executable, "-m", "edge_runtime.cli_rx"], "python -m edge_runtime.cli_rx"
 
 
@@ -191,9 +197,7 @@ def bench_cli(bundle, models_dir: str | None, runs: int, seconds: float = 60.0) 
     with tempfile.TemporaryDirectory() as d:
         path = os.path.join(d, "stream60.wav")
         write_wav(path, wav, SR)
-        args = cmd + ["--input", path, "--json", "--threads", "1"]
-        if models_dir:
-            args += ["--models", str(models_dir)]
+        args = cmd + ["--input", path, "--json", "--threads", "1", "--models", str(models_dir)]
         for _ in range(runs):
             wall, kb, rc, out, err = run_measured(args, env)
             if rc != 0:
@@ -203,7 +207,8 @@ def bench_cli(bundle, models_dir: str | None, runs: int, seconds: float = 60.0) 
             rss.append(kb * 1024 / 1e6)          # KiB -> MB (10^6 bytes)
             counts.append(sum(1 for m in lines if m.get("valid")))
     med = statistics.median(walls)
-    return dict(command=" ".join(shown.split() + ["--input", "stream60.wav", "--json", "--threads", "1"]),
+    return dict(command=" ".join(shown.split() + ["--input", "stream60.wav", "--json", "--threads", "1",
+                                                  "--models", str(models_dir)]),
                 stream_s=seconds, messages_in_stream=n_msgs, valid_decoded=counts,
                 wall_s=walls, wall_median_s=med, rtf=med / seconds, rtf_all=[w / seconds for w in walls],
                 peak_rss_mb=rss, peak_rss_max_mb=max(rss))
@@ -219,7 +224,7 @@ def startup_only(models_dir: str | None, runs: int = 3) -> float:
     with tempfile.TemporaryDirectory() as d:
         path = os.path.join(d, "short.wav")
         write_wav(path, np.zeros(SR // 2, np.float32), SR)
-        args = cmd + ["--input", path, "--threads", "1"] + (["--models", str(models_dir)] if models_dir else [])
+        args = cmd + ["--input", path, "--threads", "1", "--models", str(models_dir)]
         for _ in range(runs):
             wall, _, rc, _, err = run_measured(args, env)
             if rc != 0:
@@ -248,7 +253,8 @@ def format_report(r: dict) -> str:
     L.append("")
     L.append(f"  TX breakdown ({tx['segment_tokens']}-token segment, {tx['mel_frames']} mel frames, "
              f"{tx['audio_s']:.2f} s of audio), medians: tokenise+framing {tx['tokenise']['median_ms']:.2f} ms, "
-             f"TTS {tx['tts']['median_ms']:.2f} ms, Griffin-Lim {tx['griffin_lim']['median_ms']:.2f} ms, "
+             f"TTS {tx['tts']['median_ms']:.2f} ms, Griffin-Lim {tx['griffin_lim']['median_ms']:.2f} ms "
+             f"({tx['griffin_lim']['median_ms'] / tx['gl_iters']:.2f} ms x {tx['gl_iters']} iterations), "
              f"preamble {tx['assemble']['median_ms']:.2f} ms (total min {tx['total']['min_ms']:.1f}, "
              f"p90 {tx['total']['p90_ms']:.1f} ms, {tx['total']['runs']} runs)")
     L.append(f"  RX breakdown ({rx['window_s']:.2f} s window, decoded {'OK' if rx['decoded_ok'] else 'WRONG: ' + repr(rx['decoded'])}): "
@@ -268,11 +274,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--models", default=None)
     ap.add_argument("--runs", type=int, default=30, help="timed runs per figure (>= 20)")
     ap.add_argument("--cli-runs", type=int, default=5)
+    ap.add_argument("--rx-cmd", default=None,
+                    help="receiver command to time instead of this checkout's (e.g. 'artoo-rx')")
     ap.add_argument("--json", metavar="FILE")
     a = ap.parse_args(argv)
     from edge_runtime.inference import ModelBundle
 
+    global RX_CMD
+    RX_CMD = a.rx_cmd.split() if a.rx_cmd else None
     bundle = ModelBundle.load(a.models, threads=1)
+    a.models = str(bundle.models_dir)
     r = dict(models=str(bundle.models_dir), step=(bundle.manifest.get("checkpoint") or {}).get("step"),
              machine=f"{os.cpu_count()} CPUs, load avg {os.getloadavg()[0]:.2f}")
     r["tx"] = bench_tx(bundle, a.runs)

@@ -181,10 +181,13 @@ def riff(fmt_tag: int, channels: int, rate: int, bits: int, body: bytes, *, byte
     return b"RIFF" + struct.pack("<I", size & 0xFFFFFFFF) + payload
 
 
-# Sample rates a header may claim, kept to a range whose resampling cost is
-# bounded (see test_load_wav_absurd_sample_rate for what lies outside it).
+# Sample rates a header may claim: common ones, anything load_wav accepts
+# (audio_io.MIN_RATE..MAX_RATE), and any 32-bit value (refused with AudioIOError
+# outside that range; see test_load_wav_absurd_sample_rate).
 RATES = st.one_of(st.sampled_from([8000, 11025, 16000, 22050, 44100, 48000, 96000, 192000]),
-                  st.integers(4000, 400_000))
+                  st.integers(1_000, 768_000), st.integers(0, 2**32 - 1))
+
+
 def _mostly(common, rare):
     """`common` three times out of four (hypothesis picks one_of branches evenly)."""
     return st.one_of(common, common, common, rare)
