@@ -274,7 +274,11 @@ class Stream:
 
 
 class Synth:
-    """Transmitter front with a cache: each distinct text is synthesised once."""
+    """Transmitter front with a cache: each distinct text is synthesised once.
+
+    Message ids are fixed (the k-th distinct text gets id k mod 64) instead of
+    ``framing.new_msg_id``'s process-wide counter, so a stream's audio does not
+    depend on what else the process synthesised before (test order)."""
 
     def __init__(self, tx: Any) -> None:
         self.tx = tx
@@ -284,7 +288,7 @@ class Synth:
         """(transmission audio, samples from its start to the end of its tokens)."""
         hit = self._cache.get(text)
         if hit is None:
-            wav = self.tx.synthesize(text)
+            wav = self.tx.synthesize_ids(self.tx.encode(text), msg_id=len(self._cache) % 64)
             end = len(wav) - int(round(0.15 * SR))       # the transmission's 0.15 s tail
             hit = (wav, end)
             self._cache[text] = hit

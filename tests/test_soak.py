@@ -5,6 +5,11 @@ memory growing <= 10 MB from the first minute to the last, no valid message
 from noise alone. CI runs 5 minutes (25 messages); the full hour (300 messages)
 is marked slow (`pytest -m slow tests/test_soak.py`, or
 `python benchmarks/soak.py`). Needs the exported models.
+
+The 5-minute version asserts every criterion as the issue states it except
+"received": 25 messages cannot resolve 99 % (one miss is 96 %), so CI asks for
+>= 90 % (at most 2 misses) and the hour asserts the real 99 %. Zero wrong
+valid, zero valid from noise and <= 10 MB growth are strict in both.
 """
 from __future__ import annotations
 
@@ -17,11 +22,11 @@ pytestmark = pytest.mark.skipif(not (resolve_models_dir() / "artoo.json").is_fil
                                 reason=f"no exported models in {resolve_models_dir()} (run artoo-export)")
 
 
-def _check(res: dict) -> None:
+def _check(res: dict, received: float = 0.99) -> None:
     report = soak.format_report(res)
     assert res["wrong_valid"] == 0, report
     assert res["noise_valid"] == 0, report
-    assert res["received_rate"] >= 0.99, report
+    assert res["received_rate"] >= received, report
     assert res["rss_growth_mb"] <= 10.0, report
     assert res["stats"]["late"] == 0, report
 
@@ -29,7 +34,7 @@ def _check(res: dict) -> None:
 def test_soak_5_minutes():
     from benchmarks.streams import load_bundle
 
-    _check(soak.run_soak(load_bundle(), minutes=5, n_messages=25, snr_db=10.0, seed=0))
+    _check(soak.run_soak(load_bundle(), minutes=5, n_messages=25, snr_db=10.0, seed=0), received=0.90)
 
 
 @pytest.mark.slow
