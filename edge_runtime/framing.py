@@ -225,7 +225,7 @@ def new_msg_id(ids: Sequence[int]) -> int:
 
 @dataclass
 class _Partial:
-    first_t: float
+    last_t: float  # when its latest segment arrived
     segments: dict[int, tuple[int, ...]]
 
 
@@ -241,7 +241,7 @@ class Reassembler:
     * a message delivered within ``dedupe_s`` seconds is not delivered again,
       and late duplicates of its segments are swallowed instead of starting a
       new partial;
-    * partial messages older than ``timeout_s`` (since their first segment)
+    * partial messages that got no new segment for ``timeout_s`` seconds
       are dropped; at most ``max_partial`` partials and ``max_history``
       delivered messages are remembered (oldest evicted first), so memory is
       bounded (<= (max_partial + max_history) * 2560 ids).
@@ -264,7 +264,7 @@ class Reassembler:
         return len(self._partials)
 
     def _expire(self, t: float) -> None:
-        for key in [k for k, p in self._partials.items() if t - p.first_t > self.timeout_s]:
+        for key in [k for k, p in self._partials.items() if t - p.last_t > self.timeout_s]:
             del self._partials[key]
         for key in [k for k, (td, _) in self._history.items() if t - td > self.dedupe_s]:
             del self._history[key]
@@ -287,11 +287,14 @@ class Reassembler:
                 del self._partials[key]
                 part = None
         if part is None:
-            part = _Partial(first_t=t, segments={})
+            part = _Partial(last_t=t, segments={})
             self._partials[key] = part
             while len(self._partials) > self.max_partial:
                 self._partials.popitem(last=False)
         part.segments[seg.index] = seg.payload
+        # Stale means no progress for timeout_s: a 64-segment message takes
+        # over three minutes on the air, far longer than the timeout.
+        part.last_t = t
         if len(part.segments) < seg.count:
             return None
         del self._partials[key]
