@@ -69,7 +69,8 @@ def resolve_models_dir(path: str | os.PathLike | None = None) -> Path:
     return checkout
 
 
-def _session(data: bytes, threads: int, where: Path) -> ort.InferenceSession:
+def session_options(threads: int = 1) -> ort.SessionOptions:
+    """The one onnxruntime configuration, shared by the device and the exporter's checks."""
     so = ort.SessionOptions()
     so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
@@ -79,6 +80,11 @@ def _session(data: bytes, threads: int, where: Path) -> ort.InferenceSession:
     # Threads sleep instead of spinning between runs: the robot's audio
     # capture shares these cores.
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return so
+
+
+def _session(data: bytes, threads: int, where: Path) -> ort.InferenceSession:
+    so = session_options(threads)
     try:
         return ort.InferenceSession(data, so, providers=["CPUExecutionProvider"])
     except Exception as e:  # noqa: BLE001 - onnxruntime raises several types

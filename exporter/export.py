@@ -300,13 +300,9 @@ def ps_mel(ids: Sequence[int]) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- onnxruntime
 def session(path: str | os.PathLike, threads: int = 1) -> ort.InferenceSession:
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = threads
-    so.inter_op_num_threads = 1
-    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    so.log_severity_level = 3
-    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    from edge_runtime.inference import session_options
+
+    return ort.InferenceSession(str(path), session_options(threads), providers=["CPUExecutionProvider"])
 
 
 def run_tts(sess: ort.InferenceSession, ids: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
