@@ -475,23 +475,17 @@ class Receiver:
             return empty
         lp = _log_softmax(lp)
         best = lp.argmax(axis=1)
-        tokens: list[int] = []
-        post: list[float] = []
-        first: list[int] = []     # first and last frame of each emitted token
-        last: list[int] = []
-        prev = -1
-        for t, k in enumerate(best):
-            k = int(k)
-            if k != vocab.BLANK:
-                if k != prev:
-                    tokens.append(k)
-                    post.append(float(np.exp(lp[t, k])))
-                    first.append(t)
-                    last.append(t)
-                else:
-                    post[-1] = max(post[-1], float(np.exp(lp[t, k])))
-                    last[-1] = t
-            prev = k
+        # Greedy CTC, vectorised: a token is a run of equal non-blank frames;
+        # its posterior is the run's best frame.
+        n_out = len(best)
+        run_start = np.flatnonzero(np.concatenate(([True], best[1:] != best[:-1])))
+        run_last = np.append(run_start[1:], n_out) - 1
+        keep = best[run_start] != vocab.BLANK
+        run_post = np.exp(np.maximum.reduceat(lp[np.arange(n_out), best], run_start))
+        tokens: list[int] = best[run_start][keep].tolist()
+        post: list[float] = run_post[keep].tolist()
+        first: list[int] = run_start[keep].tolist()   # first and last frame of each emitted token
+        last: list[int] = run_last[keep].tolist()
         frame_len = n_real / lp.shape[0]          # receiver samples per output frame
         end = p.token_start + int(round(((last[-1] if last else -1) + 1) * frame_len))
         # The segment must start at this window's first token: only an SOS

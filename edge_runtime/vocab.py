@@ -13,6 +13,8 @@ from __future__ import annotations
 import unicodedata
 from typing import Iterable, Sequence
 
+import numpy as np
+
 BLANK, PAD, SOS, EOS, SPACE, UNK = 0, 1, 2, 3, 4, 5
 VOCAB_SIZE = 128
 
@@ -116,15 +118,12 @@ def is_command(tid: int) -> bool:
 
 
 def ctc_greedy(best_path: Sequence[int]) -> list[int]:
-    """Collapse a CTC best path: merge repeats, then drop blanks."""
-    out: list[int] = []
-    prev = -1
-    for t in best_path:
-        t = int(t)
-        if t != prev and t != BLANK:
-            out.append(t)
-        prev = t
-    return out
+    """Collapse a CTC best path: merge repeats, then drop blanks (vectorised)."""
+    a = np.asarray(best_path, dtype=np.int64).ravel()
+    if a.size == 0:
+        return []
+    keep = np.concatenate(([True], a[1:] != a[:-1])) & (a != BLANK)
+    return a[keep].tolist()
 
 
 def tokens_txt() -> str:
