@@ -24,6 +24,14 @@ STYLE = {
 }
 
 
+
+def _save(fig, path: Path) -> bool:
+    """Lay out, write and close a figure (every plot ends the same way)."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
 def _label(key: str) -> str:
     from .evaluate import ALL_SYSTEMS
 
@@ -59,10 +67,7 @@ def cer_vs_snr(results: dict, path: Path) -> bool:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="upper right")
     ax.set_title("Experiment 1: CER vs SNR")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return True
+    return _save(fig, path)
 
 
 def channel_bars(results: dict, path: Path) -> bool:
@@ -87,10 +92,7 @@ def channel_bars(results: dict, path: Path) -> bool:
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title("Experiment 6: channel effects")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return True
+    return _save(fig, path)
 
 
 def cer_vs_length(results: dict, path: Path) -> bool:
@@ -108,10 +110,7 @@ def cer_vs_length(results: dict, path: Path) -> bool:
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7)
     ax.set_title("Experiment 4: CER vs message length")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return True
+    return _save(fig, path)
 
 
 def rate_vs_robustness(results: dict, path: Path) -> bool:
@@ -151,10 +150,7 @@ def rate_vs_robustness(results: dict, path: Path) -> bool:
     ax.set_ylim(-3, 112)
     ax.grid(alpha=0.3, which="both")
     ax.set_title("Experiment 8: rate against robustness")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return True
+    return _save(fig, path)
 
 
 def make_all(results: dict, out: Path, meta: dict | None = None) -> list[tuple[str, str]]:
