@@ -17,9 +17,12 @@ class AudioConfig:
     n_mels: int = 40
     f_min: float = 0.0
     f_max: float = 8_000.0
-    # Griffin-Lim: 32 iterations as in the paper; fast GL (momentum) converges
-    # in those 32 to a lower spectral error than plain GL does.
-    gl_iters: int = 32
+    # Griffin-Lim: 8 fast-GL (momentum) iterations, not the paper's 32. On 400
+    # validation messages through the shipped ASR, 8 iterations scored the same
+    # CER as 32 under RT60 reverb, the combined channel and 0 dB noise
+    # (docs/results.md); a quarter of the iterations is what brings the
+    # transmit path under 25 ms on one core.
+    gl_iters: int = 8
     gl_momentum: float = 0.99
     # Procedural synthesizer chip: 60 ms = 960 samples = 6 hops.
     chip_samples: int = 960

@@ -35,24 +35,28 @@ def _ola_norm(nf: int, cfg: AudioConfig) -> np.ndarray:
 
 
 def _overlap_add(frames: np.ndarray, cfg: AudioConfig) -> np.ndarray:
+    """Sum of frames placed every hop: a few shifted block adds (one per
+    hop-sized slice of a frame), no Python loop over frames and no padded copy."""
     nf, n = frames.shape
-    k = -(-n // cfg.hop)  # hops per (padded) frame
-    padded = np.zeros((nf, k * cfg.hop), dtype=np.float32)
-    padded[:, :n] = frames
-    blocks = padded.reshape(nf, k, cfg.hop)
-    out = np.zeros((nf + k - 1, cfg.hop), dtype=np.float32)
+    hop = cfg.hop
+    k = -(-n // hop)  # hop-sized slices per frame (the last may be partial)
+    out = np.zeros((nf + k - 1, hop), dtype=np.float32)
     for j in range(k):
-        out[j : j + nf] += blocks[:, j]
+        w = min(hop, n - j * hop)
+        out[j : j + nf, :w] += frames[:, j * hop : j * hop + w]
     return out.reshape(-1)
 
 
 def istft(spec: np.ndarray, cfg: AudioConfig = AUDIO) -> np.ndarray:
     """Inverse of mel.stft (least-squares overlap-add), length (frames-1)*hop."""
     nf = spec.shape[0]
-    frames = np.fft.irfft(spec, n=cfg.n_fft, axis=-1).astype(np.float32) * hann(cfg.n_fft)
+    frames = np.fft.irfft(spec, n=cfg.n_fft, axis=-1).astype(np.float32, copy=False)
+    frames *= hann(cfg.n_fft)
     y = _overlap_add(frames, cfg)
     pad = cfg.n_fft // 2
-    return y[pad : pad + (nf - 1) * cfg.hop] * _ola_norm(nf, cfg)
+    y = y[pad : pad + (nf - 1) * cfg.hop]
+    y *= _ola_norm(nf, cfg)
+    return y
 
 
 @lru_cache(maxsize=4)
@@ -77,15 +81,20 @@ def griffin_lim(
         return np.zeros(0, dtype=np.float32)
     base = _init_phase(nb)
     angles = np.resize(base, (nf, nb)) if nf > len(base) else base[:nf]
-    prev = np.zeros_like(angles)
-    beta = momentum / (1.0 + momentum)
+    spec = mag * angles
+    beta = np.float32(momentum / (1.0 + momentum))
+    prev: np.ndarray | None = None
     for _ in range(n_iter):
-        wav = istft(mag * angles, cfg)
-        rebuilt = stft(wav, cfg)[:nf].astype(np.complex64)
-        a = rebuilt - beta * prev
-        angles = a / np.maximum(np.abs(a), 1e-8)
+        rebuilt = stft(istft(spec, cfg), cfg)[:nf]
+        a = rebuilt if prev is None else rebuilt - beta * prev
+        # mag * a / |a|, with |a|^2 from real and imaginary parts: np.abs on
+        # complex64 (hypot) costs twice as much.
+        p2 = a.real * a.real
+        p2 += a.imag * a.imag
+        np.maximum(p2, np.float32(1e-16), out=p2)
+        spec = a * (mag / np.sqrt(p2))
         prev = rebuilt
-    return istft(mag * angles, cfg)
+    return istft(spec, cfg)
 
 
 def vocode(logmel: np.ndarray, n_iter: int = AUDIO.gl_iters, cfg: AudioConfig = AUDIO) -> np.ndarray:

@@ -5,6 +5,8 @@ Pipeline per segment transmission::
     PreambleScanner (chirp)  ->  window that starts at the first token
     -> undo clock drift (np.interp)  -> normalize_rms -> logmel
     -> ASR (ONNX) log-probs -> greedy CTC -> framing.parse_segment (CRC)
+    [-> on failure: CRC-aided list search, crc_search, of the best window and
+        of that window shifted by +-1/2 and +-1/4 hop]
     -> framing.Reassembler -> Message
 
 Streaming design (all lengths at 16 kHz):
@@ -46,7 +48,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from . import framing, vocab
+from . import crc_search, framing, vocab
 from .config import AUDIO, FRAME
 from .mel import logmel, normalize_rms
 from .preamble import DEFAULT_BLOCK, DEFAULT_THRESHOLD, MIN_SPACING_S, PreambleScanner, chirp
@@ -99,6 +101,9 @@ class _Attempt:
     segment: framing.Segment | None
     end: int                   # absolute sample just after the last emitted token
     length: int                # window length (receiver samples)
+    logp: np.ndarray | None = None  # the window's CTC log-posteriors (for the list search)
+    n_real: int = 0            # receiver samples the ASR frames span
+    shift: int = 0             # window start relative to the detection's first token
 
     @property
     def confidence(self) -> float:
@@ -201,14 +206,15 @@ class Receiver:
     omitted the ONNX models are loaded from ``models_dir``.
 
     ``stats``: detections, decodes, segments (valid), valid (messages),
-    invalid, overflows, skipped_samples, late (detections whose audio had
-    already left the buffer: should stay 0).
+    invalid, recovered (segments saved by the CRC list search), overflows,
+    skipped_samples, late (detections whose audio had already left the
+    buffer: should stay 0).
     """
 
     def __init__(self, models_dir: str | None = None, bundle: Any = None, threads: int = 1,
                  sample_rate: int = AUDIO.sample_rate, *, threshold: float = DEFAULT_THRESHOLD,
                  early_step_s: float = 0.5, dedupe_s: float = 10.0,
-                 min_invalid_tokens: int = 4) -> None:
+                 min_invalid_tokens: int = 4, recover: bool = True) -> None:
         if bundle is None:
             from .inference import ModelBundle  # lazy: onnxruntime import is slow on a Pi
 
@@ -229,6 +235,9 @@ class Receiver:
         self.quiet_hops = int(round(0.15 * SR / HOP))         # silence that ends the tokens
         self.tail_pad = int(round(0.08 * SR))                 # kept after the last loud hop
         self.max_sos = int(round(0.3 * SR))                   # SOS must be emitted this early
+        # window shifts (samples) the failure recovery re-decodes (see _recover)
+        self.recover_shifts = (-HOP // 2, HOP // 2, -HOP // 4, HOP // 4) if recover else ()
+        self.recover = bool(recover)
         # ASR input cap (after undoing drift): the model window plus the tail
         self.max_model_samples = FRAME.max_tts_frames * HOP + int(round(FRAME.tail_s * SR))
         chirp_guard = len(chirp()) + int(round(FRAME.guard_s * SR))
@@ -237,7 +246,7 @@ class Receiver:
         self.capacity = self.window + self.latency + self.noise_len + chirp_guard + SR
         self.reassembler = framing.Reassembler(dedupe_s=dedupe_s)
         self.stats = dict(detections=0, decodes=0, segments=0, valid=0, invalid=0,
-                          overflows=0, skipped_samples=0, late=0)
+                          recovered=0, overflows=0, skipped_samples=0, late=0)
         self._buf = np.zeros(0, np.float32)
         self._buf_start = 0            # absolute index of self._buf[0]
         self._end = 0                  # absolute index just past the last sample
@@ -420,6 +429,9 @@ class Receiver:
                 att = self._attempt(p, n_av)
                 if att.segment is not None:
                     return True, self._accept(p, att)
+            att = self._recover(p)
+            if att is not None:
+                return True, self._accept(p, att)
             return True, self._reject(p)
         if n_av < self.min_len:
             return False, []
@@ -450,9 +462,10 @@ class Receiver:
             p.best = att
         return att
 
-    def _decode(self, p: _Pending, n: int) -> _Attempt:
+    def _decode(self, p: _Pending, n: int, shift: int = 0) -> _Attempt:
         self.stats["decodes"] += 1
-        x = self._slice(p.token_start, p.token_start + n)
+        start = p.token_start + shift
+        x = self._slice(start, start + n)
         n_real = len(x)
         ratio = 1.0
         if abs(p.drift) > 1e-3 and n_real > 1:
@@ -463,20 +476,26 @@ class Receiver:
         if len(x) > self.max_model_samples:   # never longer than the model's window + tail
             x = x[: self.max_model_samples]
             n_real = min(n_real, int(round(len(x) * ratio)))
-        empty = _Attempt([], [], None, p.token_start, n)
+        empty = _Attempt([], [], None, start, n, shift=shift)
         if len(x) < HOP * 4:
             return empty
         try:
             lp = np.asarray(self.bundle.asr_logits(logmel(normalize_rms(x))), np.float32)
         except Exception as e:  # a model failure must not stop the stream
-            log.warning("ASR failed on the window at %.2f s: %s", p.token_start / SR, e)
+            log.warning("ASR failed on the window at %.2f s: %s", start / SR, e)
             return empty
         if lp.ndim != 2 or lp.shape[0] == 0:
             return empty
-        lp = _log_softmax(lp)
-        best = lp.argmax(axis=1)
-        # Greedy CTC, vectorised: a token is a run of equal non-blank frames;
-        # its posterior is the run's best frame.
+        lp = _log_softmax(lp)   # a no-op for the bundle's log-probs; stand-ins may return logits
+        return self._read(p, lp, lp.argmax(axis=1), n_real, n, shift)
+
+    def _read(self, p: _Pending, lp: np.ndarray, best: np.ndarray, n_real: int, n: int,
+              shift: int) -> _Attempt:
+        """Greedy CTC collapse of the frame label path ``best`` and the
+        segment checks on the span that belongs to this transmission."""
+        start = p.token_start + shift
+        # A token is a run of equal non-blank frames; its posterior is the
+        # run's best frame.
         n_out = len(best)
         run_start = np.flatnonzero(np.concatenate(([True], best[1:] != best[:-1])))
         run_last = np.append(run_start[1:], n_out) - 1
@@ -487,7 +506,8 @@ class Receiver:
         first: list[int] = run_start[keep].tolist()   # first and last frame of each emitted token
         last: list[int] = run_last[keep].tolist()
         frame_len = n_real / lp.shape[0]          # receiver samples per output frame
-        end = p.token_start + int(round(((last[-1] if last else -1) + 1) * frame_len))
+        end = start + int(round(((last[-1] if last else -1) + 1) * frame_len))
+        extra = dict(logp=lp, n_real=n_real, shift=shift)
         # The segment must start at this window's first token: only an SOS
         # emitted in the first max_sos_s counts, and only its own SOS..EOS span
         # is checked, so a later transmission that falls inside the window
@@ -504,14 +524,43 @@ class Receiver:
                 break
             seg = framing.parse_segment(tokens[i : j + 1])
             if seg is not None:
-                end = p.token_start + int(round((last[j] + 1) * frame_len))
-                return _Attempt(tokens[i : j + 1], post[i : j + 1], seg, end, n)
+                end = start + int(round((last[j] + 1) * frame_len))
+                return _Attempt(tokens[i : j + 1], post[i : j + 1], seg, end, n, **extra)
             span = span or (i, j)
         if span is not None:   # report what belongs to this transmission only
             i, j = span
-            end = p.token_start + int(round((last[j] + 1) * frame_len))
-            return _Attempt(tokens[i : j + 1], post[i : j + 1], None, end, n)
-        return _Attempt(tokens, post, None, end, n)
+            end = start + int(round((last[j] + 1) * frame_len))
+            return _Attempt(tokens[i : j + 1], post[i : j + 1], None, end, n, **extra)
+        return _Attempt(tokens, post, None, end, n, **extra)
+
+    def _recover(self, p: _Pending) -> _Attempt | None:
+        """Last chance for a detection none of whose decodes passed: CRC-aided
+        list decoding (crc_search) of the best window, then of that window
+        moved by half and a quarter hop either way (the STFT grid falls
+        differently on the chips). Bounded: at most len(recover_shifts) + 1
+        windows x crc_search.max_candidates() candidate paths."""
+        base = p.best
+        if not self.recover or base is None or base.logp is None:
+            return None
+        windows = [base]
+        for s in self.recover_shifts:
+            if p.token_start + s < self._buf_start:
+                continue
+            att = self._decode(p, base.length, s)
+            if att.segment is not None:
+                self.stats["recovered"] += 1
+                return att
+            if att.logp is not None:
+                windows.append(att)
+        for w in windows:
+            for path in crc_search.flipped_paths(w.logp):
+                att = self._read(p, w.logp, path, w.n_real, w.length, w.shift)
+                if att.segment is not None:
+                    self.stats["recovered"] += 1
+                    log.debug("detection at %.2f s recovered by the CRC list search",
+                              p.chirp_start / SR)
+                    return att
+        return None
 
     def _snr_db(self, p: _Pending, end: int) -> float | None:
         if p.noise_power is None or p.noise_power <= 1e-12:
