@@ -7,7 +7,7 @@ onnxruntime are imported, and the ONNX sessions get 1 intra-op thread. Figures:
 
 * TX: ``Transmitter.synthesize`` of a 20-character message (20 tokens + 8
   framing = one 28-token segment): tokenise + framing + TTS + Griffin-Lim
-  (32 iterations) + preamble; median of --runs after 3 warm-ups; target <= 25 ms.
+  (AUDIO.gl_iters iterations) + preamble; median of --runs after 3 warm-ups; target <= 25 ms.
   Broken down into TTS (ONNX) and Griffin-Lim.
 * RX decode of one 20-character message window (first token .. end + tail):
   log-mel + ASR (ONNX) + greedy CTC + CRC/framing parse; median; target <= 5 ms.

@@ -32,7 +32,10 @@ SEGIDX <= SEGCOUNT, no framing ids inside, payload ids 4..127) reject a
 further large fraction of random token strings first (a random in-range span
 of the right shape passes only with probability ~ 2^-16 * 1/4 * 1/2), so a
 garbled segment is delivered as a wrong message far less than once in 10^5
-received segments. Errors are not corrected here: a missing segment means the
+received segments. This module does not correct errors; the receiver's bounded
+CRC-aided list search (edge_runtime.crc_search) may try up to a few hundred
+near-greedy candidates for a failed window, which keeps the wrong-valid rate
+per failed window below ~1e-3 by the same arithmetic. A missing segment means the
 message is not delivered (the application retransmits).
 
 Known limitation: segments are tied together only by MSGID (6 bits) and

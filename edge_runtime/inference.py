@@ -80,6 +80,12 @@ def session_options(threads: int = 1) -> ort.SessionOptions:
     # Threads sleep instead of spinning between runs: the robot's audio
     # capture shares these cores.
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    # The int8 graphs store Conv kernels and the embedding as int8 behind a
+    # DequantizeLinear. With the QDQ transformers off, constant folding turns
+    # those into float constants once, at load, instead of dequantising them on
+    # every run (ASR 4.57 -> 4.06 ms on a 1.8 s window, interleaved runs,
+    # benchmarks/bench_runtime.py). The graphs contain no QDQ pairs to fuse.
+    so.add_session_config_entry("session.disable_quant_qdq", "1")
     return so
 
 

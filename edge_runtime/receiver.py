@@ -553,6 +553,11 @@ class Receiver:
             if att.logp is not None:
                 windows.append(att)
         for w in windows:
+            # Only windows whose greedy decode already framed a segment (an
+            # early SOS .. EOS span): a near miss, not noise that set off the
+            # detector. On 200 RT60-0.4 s windows every recovery had one.
+            if not (w.tokens and w.tokens[0] == vocab.SOS and w.tokens[-1] == vocab.EOS):
+                continue
             for path in crc_search.flipped_paths(w.logp):
                 att = self._read(p, w.logp, path, w.n_real, w.length, w.shift)
                 if att.segment is not None:

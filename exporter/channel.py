@@ -23,10 +23,66 @@ from edge_runtime.config import AUDIO
 
 SR = AUDIO.sample_rate
 NOISE_KINDS = ("white", "pink", "brown")
+# Synthetic non-stationary textures (the receiver fine-tune's harsher channel):
+# stand-ins for the crowds, keyboards, engines and machinery a robot hears.
+TEXTURE_KINDS = ("babble", "clicks", "hum", "bursts", "whine")
+
+
+def _bandpass(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    spec = np.fft.rfft(x)
+    f = np.fft.rfftfreq(len(x), 1.0 / SR)
+    spec[(f < lo) | (f > hi)] = 0.0
+    return np.fft.irfft(spec, len(x))
+
+
+def _envelope(n: int, rate_hz: float, rng: np.random.Generator, depth: float = 1.0) -> np.ndarray:
+    """Smooth random gain in [1 - depth, 1] varying at about rate_hz."""
+    k = max(2, int(n / SR * rate_hz) + 2)
+    pts = rng.random(k)
+    env = np.interp(np.arange(n), np.linspace(0, n - 1, k), pts)
+    return 1.0 - depth + depth * env
+
+
+def texture_noise(n: int, kind: str, rng: np.random.Generator) -> np.ndarray:
+    """Unit-power non-stationary noise of one TEXTURE_KINDS kind (see there)."""
+    t = np.arange(n) / SR
+    if kind == "babble":      # several talkers: speech-band noise, syllabic AM
+        x = sum(_bandpass(rng.standard_normal(n), 200, 3800) * _envelope(n, rng.uniform(3, 8), rng) ** 2
+                for _ in range(int(rng.integers(3, 9))))
+    elif kind == "clicks":    # keyboard / dishes: decaying noise bursts at random times
+        x = 0.05 * colored_noise(n, "pink", rng)
+        for at in rng.integers(0, max(1, n), size=int(rng.poisson(max(1.0, rng.uniform(2, 15) * n / SR)))):
+            m = int(rng.uniform(0.002, 0.03) * SR)
+            seg = rng.standard_normal(m) * np.exp(-np.arange(m) / (m / 4)) * rng.uniform(0.3, 1.0)
+            e = min(n, at + m)
+            x[at:e] += seg[: e - at]
+    elif kind == "hum":       # engine / fan: harmonics of a wobbling f0 plus rumble
+        f0 = rng.uniform(25, 160) * (1 + 0.02 * np.sin(2 * np.pi * rng.uniform(0.1, 1.0) * t))
+        ph = 2 * np.pi * np.cumsum(f0) / SR
+        x = sum(rng.uniform(0.2, 1.0) / k * np.sin(k * ph + rng.uniform(0, 2 * np.pi))
+                for k in range(1, int(rng.integers(8, 40))) if k * f0.mean() < SR / 2)
+        x = x / np.sqrt(np.mean(x**2) + 1e-12) + 0.5 * colored_noise(n, "brown", rng)
+    elif kind == "bursts":    # traffic, rain gusts, cheering: gated coloured noise
+        x = colored_noise(n, str(rng.choice(NOISE_KINDS)), rng)
+        seg = int(rng.uniform(0.1, 0.8) * SR)
+        gates = rng.uniform(0.05, 1.0, size=n // max(seg, 1) + 1)
+        x = x * np.repeat(gates, seg)[:n]
+    elif kind == "whine":     # motors, alarms: a few drifting tones over hiss
+        x = 0.3 * colored_noise(n, "white", rng)
+        for _ in range(int(rng.integers(1, 4))):
+            f = rng.uniform(300, 6000) * (1 + rng.uniform(-0.05, 0.05) * np.sin(2 * np.pi * rng.uniform(0.05, 2) * t))
+            x = x + rng.uniform(0.3, 1.0) * np.sin(2 * np.pi * np.cumsum(f) / SR)
+    else:
+        raise ValueError(f"unknown noise texture {kind!r}")
+    x = np.asarray(x, np.float64)
+    return (x / np.sqrt(np.mean(x**2) + 1e-12)).astype(np.float32)
 
 
 def colored_noise(n: int, kind: str, rng: np.random.Generator) -> np.ndarray:
-    """Unit-power noise; pink is 1/f and brown 1/f^2 in power, shaped by FFT."""
+    """Unit-power noise; pink is 1/f and brown 1/f^2 in power, shaped by FFT.
+    ``kind`` may also be one of TEXTURE_KINDS (texture_noise)."""
+    if kind in TEXTURE_KINDS:
+        return texture_noise(n, kind, rng)
     if kind == "mixed":
         x = sum(colored_noise(n, k, rng) for k in NOISE_KINDS)
         return (x / np.sqrt(np.mean(x**2) + 1e-12)).astype(np.float32)
@@ -88,6 +144,28 @@ def exp_rir(rt60: float, delay_s: float = 0.02, drr_db: float = 0.0, rng: np.ran
     return tail.astype(np.float32)
 
 
+def room_rir(rt60: float, drr_db: float = 0.0, rng: np.random.Generator | None = None) -> np.ndarray:
+    """A less idealised room than exp_rir: a few discrete early reflections
+    (1-40 ms) and a late tail whose decay is frequency dependent (lows ring
+    1.3x longer than rt60, highs above 3 kHz 0.6x), onset after 5-25 ms."""
+    rng = rng or np.random.default_rng(0)
+    onset = rng.uniform(0.005, 0.025)
+    n = int((onset + 1.3 * rt60) * SR) + 1
+    t = np.arange(n) / SR
+    tail = np.zeros(n)
+    for lo, hi, k in ((0, 500, 1.3), (500, 3000, 1.0), (3000, SR / 2, 0.6)):
+        tail += _bandpass(rng.standard_normal(n), lo, hi) * np.exp(-6.91 * t / max(k * rt60, 1e-3))
+    tail[: int(onset * SR)] = 0.0
+    for _ in range(int(rng.integers(2, 9))):
+        at = int(rng.uniform(0.001, 0.04) * SR)
+        if at < n:
+            tail[at] += rng.choice([-1, 1]) * rng.uniform(0.2, 0.7)
+    tail[0] = 0.0
+    tail *= np.sqrt(10 ** (-drr_db / 10) / (np.sum(tail**2) + 1e-12))
+    tail[0] = 1.0
+    return tail.astype(np.float32)
+
+
 def echo_rir(decay: float = 0.4, delay_s: float = 0.02, n_echoes: int = 12) -> np.ndarray:
     """Echo-train reading of the paper's 'exponential decay (tau=0.4, 20 ms
     delay)': reflections every delay_s, each decay times the previous one
@@ -130,6 +208,7 @@ class ChannelParams:
     clip: tuple[str, float] | None = None
     rt60: float | None = None
     drr_db: float = 0.0
+    room: bool = False          # room_rir instead of exp_rir
     drift: float = 0.0
     snr_db: float | None = None
     noise_kind: str = "white"
@@ -154,6 +233,26 @@ def sample_channel(rng: np.random.Generator, snr_range: tuple[float, float] = (-
     return p
 
 
+def sample_harsh_channel(rng: np.random.Generator) -> ChannelParams:
+    """The receiver fine-tune's channel (exporter/finetune_asr.py): longer and
+    less regular rooms (RT60 0.2-2.5 s log-uniform, room_rir), non-stationary
+    noise textures, small-speaker EQ. No measured data is used here."""
+    p = ChannelParams(gain_db=float(rng.uniform(-12, 6)))
+    if rng.random() < 0.6:
+        p.eq = [(float(np.exp(rng.uniform(np.log(150), np.log(5000)))), float(rng.uniform(-10, 8)), float(rng.uniform(0.5, 2.5))) for _ in range(int(rng.integers(1, 4)))]
+    if rng.random() < 0.25:
+        p.clip = ("hard", float(rng.uniform(0.2, 0.8))) if rng.random() < 0.6 else ("soft", float(rng.uniform(1.5, 6.0)))
+    if rng.random() < 0.8:
+        p.rt60 = float(np.exp(rng.uniform(np.log(0.2), np.log(2.5))))
+        p.drr_db, p.room = float(rng.uniform(-6, 8)), True
+    if rng.random() < 0.4:
+        p.drift = float(rng.uniform(-0.02, 0.02))
+    if rng.random() < 0.9:
+        p.snr_db = float(rng.uniform(-3, 20))
+        p.noise_kind = str(rng.choice(TEXTURE_KINDS)) if rng.random() < 0.6 else str(rng.choice(["white", "pink", "brown", "mixed"]))
+    return p
+
+
 def apply_channel(x: np.ndarray, p: ChannelParams, rng: np.random.Generator) -> np.ndarray:
     """Speaker (EQ, clipping) -> room (reverb) -> clock (drift) -> ambient noise -> mic gain.
     The input is assumed peak-normalised (the transmitter plays at 0.9 peak)."""
@@ -165,7 +264,8 @@ def apply_channel(x: np.ndarray, p: ChannelParams, rng: np.random.Generator) -> 
         kind, v = p.clip
         y = hard_clip(y, v) if kind == "hard" else soft_clip(y, v)
     if p.rt60:
-        y = convolve(y, exp_rir(p.rt60, drr_db=p.drr_db, rng=rng))
+        rir = room_rir(p.rt60, p.drr_db, rng) if p.room else exp_rir(p.rt60, drr_db=p.drr_db, rng=rng)
+        y = convolve(y, rir)
     y = drift(y, p.drift)
     if p.snr_db is not None:
         y = add_noise(y, p.snr_db, p.noise_kind, rng, ref_power=active_power(y) if clean_ref > 0 else None)

@@ -1,6 +1,6 @@
 """The codec table of issue #2 / paper Table VII, through the deployment path:
 
-    TTS -> numpy Griffin-Lim (32 it.) -> peak 0.9 -> preamble framing -> channel
+    TTS -> numpy Griffin-Lim (AUDIO.gl_iters) -> peak 0.9 -> preamble framing -> channel
         -> window at the first token -> numpy mel -> ASR -> greedy CTC
 
 on the validation split, N messages per row, seeded. The receiver window

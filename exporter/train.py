@@ -256,7 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--phase1", type=float, default=0.45, help="fraction of steps at the end of phase 1")
     p.add_argument("--tts-frac", type=float, default=0.5, help="fraction of each batch the TTS synthesises (the ASR sees all of it as PS audio)")
     p.add_argument("--wav-frac", type=float, default=0.34, help="fraction of the TTS items sent through Griffin-Lim + waveform channel")
-    p.add_argument("--gl-iters-train", type=int, default=16, help="Griffin-Lim iterations inside training (deployment uses 32)")
+    p.add_argument("--gl-iters-train", type=int, default=16, help="Griffin-Lim iterations inside training (deployment: AUDIO.gl_iters)")
     p.add_argument("--ps-only", action="store_true", help="train only the ASR on PS audio (the 'PS + detached ASR' baseline)")
     p.add_argument("--val-every", type=int, default=300)
     p.add_argument("--val-size", type=int, default=32)

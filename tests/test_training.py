@@ -27,7 +27,7 @@ def test_griffin_lim_twin_agrees():
     a = griffinlim.vocode(m)
     b = TorchFrontEnd().griffin_lim(torch.from_numpy(m)[None])[0].numpy()
     assert a.shape == b.shape
-    # Same algorithm, float32 rounding compounds over 32 iterations: compare mels.
+    # Same algorithm, float32 rounding compounds over the iterations: compare mels.
     assert np.max(np.abs(mel.logmel(a) - mel.logmel(b))) < 0.05
 
 
@@ -72,3 +72,46 @@ def test_training_smoke(tmp_path):
     assert main(["--steps", "4", "--batch-size", "4", "--out", str(tmp_path), "--resume", "--val-every", "100",
                  "--quiet", "--workers", "0", "--warmup", "2", "--calibrate-steps", "0"]) == 0
     assert torch.load(tmp_path / "last.pt", weights_only=False)["step"] == 4
+
+
+def test_harsh_channel_pieces_are_sane():
+    from exporter import channel as ch
+
+    rng = np.random.default_rng(3)
+    for kind in ch.TEXTURE_KINDS:
+        x = ch.texture_noise(16_000, kind, rng)
+        assert x.dtype == np.float32 and x.shape == (16_000,) and np.all(np.isfinite(x))
+        assert np.mean(x.astype(np.float64) ** 2) == pytest.approx(1.0, rel=1e-3)
+        # non-stationary: the power of 100 ms blocks varies (white noise: < 1.5x)
+        blocks = np.mean(x[:16_000].reshape(10, -1).astype(np.float64) ** 2, axis=1)
+        assert kind in ("hum", "whine") or blocks.max() / blocks.min() > 1.5
+    h = ch.room_rir(1.0, drr_db=0.0, rng=rng)
+    assert h[0] == 1.0 and len(h) == pytest.approx(1.3 * 16_000, rel=0.05)
+    assert np.sum(h[1:].astype(np.float64) ** 2) == pytest.approx(1.0, rel=1e-3)   # DRR 0 dB
+    late = np.sum(h[8000:].astype(np.float64) ** 2) / np.sum(h[1:8000].astype(np.float64) ** 2)
+    assert late < 0.05                                  # decays: RT60 1 s, -30 dB by 0.5 s
+    y = ch.apply_channel(np.ones(8000, np.float32) * 0.1, ch.sample_harsh_channel(rng), rng)
+    assert y.shape == (8000,) and np.all(np.isfinite(y))
+
+
+def test_finetune_asr_smoke(tmp_path):
+    from exporter.finetune_asr import main
+
+    from pathlib import Path
+
+    ckpt = str(Path(__file__).resolve().parents[1] / "models" / "artoo.pt")
+    args = ["--checkpoint", ckpt, "--steps", "3", "--batch-size", "3", "--cache", "6", "--val-size", "3",
+            "--val-every", "3", "--ckpt-every", "3", "--workers", "0", "--quiet", "--out", str(tmp_path)]
+    assert main(args) == 0
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert rows[0]["step"] == 0 and rows[-1]["step"] == 3 and "val" in rows[-1]
+    st = torch.load(tmp_path / "last.pt", weights_only=False)
+    base = torch.load(ckpt, weights_only=False)
+    assert st["finetune"]["step"] == 3 and (tmp_path / "best.pt").exists()
+    # the TTS is untouched, the ASR moved
+    assert all(torch.equal(st["tts"][k], base["tts"][k]) for k in base["tts"])
+    assert any(not torch.equal(st["asr"][k], base["asr"][k]) for k in base["asr"] if base["asr"][k].is_floating_point())
+    args[args.index("--steps") + 1] = "4"
+    assert main(args + ["--resume"]) == 0
+    assert torch.load(tmp_path / "last.pt", weights_only=False)["finetune"]["step"] == 4
+    assert main(["--checkpoint", str(tmp_path / "missing.pt"), "--out", str(tmp_path)]) == 2

@@ -1,0 +1,231 @@
+"""artoo-finetune-asr: adapt the receiver (ASR) to harsher rooms and noise,
+with the transmitter (TTS) frozen, so nothing already on the air changes.
+
+    python -m exporter.finetune_asr --checkpoint models/artoo.pt --steps 3000 --out runs/ft
+
+Why: the co-trained ASR saw reverb in 40% of its items (exp_rir, RT60 <= 0.9 s)
+and stationary noise only; the measured rooms of realdata/ (evaluation only)
+ring longer and less regularly, and real noise comes in bursts. This stage
+trains on the deployment path's own audio: the frozen TTS's mel -> numpy
+Griffin-Lim (AUDIO.gl_iters, as the transmitter plays it), cached once for
+``--cache`` training messages, then every step a fresh channel draw, half from
+the co-training channel (channel.sample_channel) and half from
+channel.sample_harsh_channel (room_rir up to RT60 2.5 s, synthetic noise
+textures), cut and normalised as the receiver does (train.receive_window).
+
+Writes OUT/last.pt every --ckpt-every steps (resumable with --resume) and
+OUT/best.pt (the lowest mean validation CER, checked every --val-every steps on
+fixed channel draws), both complete checkpoints for artoo-export;
+OUT/metrics.jsonl holds the losses and validation CERs.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import logging
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from edge_runtime import vocab
+from edge_runtime.griffinlim import vocode
+
+from . import channel as ch
+from .corpus import build_corpus
+from .metrics import corpus_cer
+from .models import ASR, TTS, ASRConfig, TTSConfig
+from .train import ctc, framed, pad_stack, receive_window
+
+log = logging.getLogger("artoo.finetune")
+
+VAL_CHANNELS = ("train", "harsh", "rt60_1.2s")
+
+
+def token_audio_cache(tts: TTS, payloads: list[list[int]], seed: int, progress: bool = True) -> list[tuple[list[int], np.ndarray]]:
+    """(framed tokens, transmitter audio) for each payload, deployment path."""
+    rng = np.random.default_rng([seed, 77])
+    out = []
+    t0 = time.time()
+    with torch.no_grad():
+        for i, p in enumerate(payloads):
+            seq = framed(p, rng)
+            mel = tts(torch.tensor([seq], dtype=torch.long))[0][0].numpy()
+            out.append((seq, ch.peak_normalize(vocode(mel))))
+            if progress and (i + 1) % 200 == 0:
+                print(f"\r[cache] {i + 1}/{len(payloads)} ({time.time() - t0:.0f}s)", end="", file=sys.stderr, flush=True)
+    if progress:
+        print(file=sys.stderr)
+    return out
+
+
+def draw_channel(rng: np.random.Generator, kind: str) -> ch.ChannelParams:
+    if kind == "train":
+        return ch.sample_channel(rng)
+    if kind == "harsh":
+        return ch.sample_harsh_channel(rng)
+    if kind.startswith("rt60_"):
+        return ch.ChannelParams(rt60=float(kind[5:-1]), drr_db=0.0, room=True, snr_db=15.0, noise_kind="mixed")
+    raise ValueError(kind)
+
+
+class Batches(torch.utils.data.IterableDataset):
+    """Endless batches of (channel(cached audio) -> receiver mel, tokens)."""
+
+    def __init__(self, cache: list, batch: int, seed: int, p_harsh: float):
+        self.cache, self.batch, self.seed, self.p_harsh = cache, batch, seed, p_harsh
+
+    def __iter__(self):
+        torch.set_num_threads(1)
+        info = torch.utils.data.get_worker_info()
+        rng = np.random.default_rng([self.seed, info.id if info else 0, int(time.time())])
+        while True:
+            pick = rng.integers(0, len(self.cache), size=self.batch)
+            mels, toks = [], []
+            for i in pick:
+                seq, wav = self.cache[int(i)]
+                kind = "harsh" if rng.random() < self.p_harsh else "train"
+                mels.append(receive_window(wav, draw_channel(rng, kind), rng))
+                toks.append(np.array(seq, np.int64))
+            mel, mel_len = pad_stack(mels)
+            tok, tok_len = pad_stack(toks, vocab.PAD)
+            yield mel, mel_len, tok, tok_len
+
+
+def validation_set(cache: list, seed: int = 11) -> dict[str, list[tuple[list[int], np.ndarray]]]:
+    """Fixed channel draws: the same mels every validation."""
+    out = {}
+    for kind in VAL_CHANNELS:
+        rng = np.random.default_rng([seed, len(kind)])
+        out[kind] = [(seq, receive_window(wav, draw_channel(rng, kind), rng)) for seq, wav in cache]
+    return out
+
+
+def validate(asr: ASR, vset: dict) -> dict[str, float]:
+    asr.eval()
+    res = {}
+    with torch.no_grad():
+        for kind, items in vset.items():
+            hyps = []
+            for seq, mel in items:
+                lp = asr(torch.from_numpy(mel)[None])[0]
+                hyps.append(vocab.ctc_greedy(lp.argmax(-1).tolist()))
+            res[kind] = round(100 * corpus_cer([s for s, _ in items], hyps), 3)
+    asr.train()
+    res["mean"] = round(float(np.mean([res[k] for k in VAL_CHANNELS])), 3)
+    return res
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="artoo-finetune-asr", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 2)[2])
+    p.add_argument("--checkpoint", type=Path, default=Path("models/artoo.pt"), help="co-trained checkpoint (TTS frozen, ASR adapted)")
+    p.add_argument("--out", type=Path, default=Path("runs/finetune"), help="run directory")
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=3e-4, help="AdamW peak lr (cosine to 0, 100 warm-up steps)")
+    p.add_argument("--p-harsh", type=float, default=0.5, help="fraction of items from the harsh channel")
+    p.add_argument("--cache", type=int, default=2000, help="training messages whose audio is cached")
+    p.add_argument("--val-size", type=int, default=64)
+    p.add_argument("--val-every", type=int, default=250)
+    p.add_argument("--ckpt-every", type=int, default=100)
+    p.add_argument("--threads", type=int, default=1, help="torch threads for the model maths")
+    p.add_argument("--workers", type=int, default=1, help="data worker processes (0 = inline)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--quiet", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    torch.set_num_threads(max(1, a.threads))
+    torch.manual_seed(a.seed)
+    if not a.checkpoint.is_file():
+        print(f"artoo-finetune-asr: checkpoint not found: {a.checkpoint}", file=sys.stderr)
+        return 2
+    a.out.mkdir(parents=True, exist_ok=True)
+    base = torch.load(a.checkpoint, map_location="cpu", weights_only=False)
+    tts = TTS(TTSConfig(**base["tts_cfg"]))
+    tts.load_state_dict(base["tts"])
+    tts.eval()
+    asr = ASR(ASRConfig(**base["asr_cfg"]))
+    asr.load_state_dict(base["asr"])
+    opt = torch.optim.AdamW(asr.parameters(), lr=a.lr, weight_decay=1e-2)
+    warm = 100
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / warm) * 0.5 * (1 + math.cos(math.pi * min(1.0, s / max(1, a.steps)))))
+    step, best = 0, float("inf")
+    last = a.out / "last.pt"
+    if a.resume and last.is_file():
+        st = torch.load(last, map_location="cpu", weights_only=False)
+        asr.load_state_dict(st["asr"])
+        opt.load_state_dict(st["finetune"]["opt"])
+        sched.load_state_dict(st["finetune"]["sched"])
+        step, best = st["finetune"]["step"], st["finetune"]["best"]
+        log.info("resumed at step %d (best %.3f)", step, best)
+
+    corpus = build_corpus()
+    cache = token_audio_cache(tts, corpus["train"][: a.cache], a.seed, not a.quiet)
+    vset = validation_set(token_audio_cache(tts, corpus["val"][: a.val_size], a.seed + 1, False))
+    data = Batches(cache, a.batch_size, a.seed + step, a.p_harsh)
+    it = iter(torch.utils.data.DataLoader(data, batch_size=None, num_workers=a.workers,
+                                          persistent_workers=a.workers > 0) if a.workers else data)
+    metrics = (a.out / "metrics.jsonl").open("a")
+
+    def checkpoint(path: Path, val: dict | None) -> None:
+        st = copy.copy(base)
+        st["asr"] = asr.state_dict()
+        st["finetune"] = dict(step=step, best=best, of=str(a.checkpoint), base_step=base.get("step"),
+                              args={k: str(v) for k, v in vars(a).items()}, val=val,
+                              opt=opt.state_dict(), sched=sched.state_dict())
+        tmp = path.with_suffix(".tmp")
+        torch.save(st, tmp)
+        tmp.replace(path)
+
+    if step == 0:
+        v = validate(asr, vset)
+        metrics.write(json.dumps({"step": 0, "val": v}) + "\n")
+        metrics.flush()
+        log.info("step 0 val %s", v)
+    t0, losses = time.time(), []
+    asr.train()
+    while step < a.steps:
+        mel, mel_len, tok, tok_len = next(it)
+        loss = ctc(asr, mel, mel_len, tok, tok_len)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(asr.parameters(), 1.0)
+        opt.step()
+        sched.step()
+        step += 1
+        losses.append(loss.item())
+        if step % 20 == 0 and not a.quiet:
+            rate = (time.time() - t0) / max(1, len(losses))
+            print(f"\r[finetune] step {step}/{a.steps} loss {np.mean(losses[-20:]):.3f} "
+                  f"{rate:.2f} s/step, ~{(a.steps - step) * rate / 60:.0f} min left", end="", file=sys.stderr, flush=True)
+        val = None
+        if step % a.val_every == 0 or step == a.steps:
+            val = validate(asr, vset)
+            if val["mean"] < best:
+                best = val["mean"]
+                checkpoint(a.out / "best.pt", val)
+            log.info("step %d val %s (best %.3f)", step, val, best)
+        if step % 20 == 0 or val is not None:
+            metrics.write(json.dumps({"step": step, "loss": round(float(np.mean(losses[-20:])), 4),
+                                      "lr": sched.get_last_lr()[0], **({"val": val} if val else {})}) + "\n")
+            metrics.flush()
+        if step % a.ckpt_every == 0 or step == a.steps:
+            checkpoint(last, val)
+    metrics.close()
+    log.info("done: best mean validation CER %.3f -> %s", best, a.out / "best.pt")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
