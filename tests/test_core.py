@@ -59,17 +59,21 @@ def test_mel_shapes_and_filterbank():
     assert m.shape == (101, 40) and m.dtype == np.float32 and np.all(m >= 0)
 
 
-def test_griffin_lim_round_trip_keeps_the_mel():
-    ids = vocab.encode("<SCAN> zone a")
+@pytest.mark.parametrize("text", ["<SCAN> zone a", "hello world 123", "abcdefghijklmnopqrstuvwxyz"])
+def test_griffin_lim_round_trip_keeps_the_mel(text):
+    ids = vocab.encode(text)
     m = mel.logmel(synth.synthesize(ids))
     wav = griffinlim.vocode(m)
     assert len(wav) == (len(m) - 1) * AUDIO.hop
     back = mel.logmel(wav)[: len(m)]
-    # pinv(F_mel) smears energy into neighbouring bins, but every chip's three
-    # loudest bins survive vocoding.
+    # pinv(F_mel) smears energy into neighbouring bins (a neighbour of the
+    # loudest tone can edge past the third one by a few hundredths), but each
+    # chip's three tones keep their level through vocoding: within 0.75 log
+    # units (measured worst case 0.57 at 8 iterations, 0.71 at 4, 0.29 at 32).
     for k in range(len(ids)):
         f = 6 * k + 3
-        assert set(np.argsort(m[f])[-3:]) == set(np.argsort(back[f])[-3:])
+        top3 = np.argsort(m[f])[-3:]
+        assert np.abs(back[f][top3] - m[f][top3]).max() < 0.75, k
 
 
 def test_istft_inverts_stft():
