@@ -248,6 +248,70 @@ def _tidy(model: onnx.ModelProto, output_dims: dict[str, dict[int, str]]) -> onn
     return model
 
 
+def fuse_erf_gelu(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int]:
+    """Replace the exact-GELU subgraph the exporter writes at opset 18,
+    ``x * (0.5 * (1 + erf(x / sqrt 2)))``, by onnxruntime's fused
+    com.microsoft Gelu. onnxruntime's own GeluFusion does not match this
+    operand order, so the ASR's subsampling ran five elementwise passes over
+    its largest activations. Returns the model and the number fused."""
+    from onnx import helper, numpy_helper
+
+    g = model.graph
+    nodes = list(g.node)
+    consts = {i.name: numpy_helper.to_array(i) for i in g.initializer}
+    consts.update({n.output[0]: numpy_helper.to_array(n.attribute[0].t) for n in nodes
+                   if n.op_type == "Constant" and n.attribute and n.attribute[0].type == onnx.AttributeProto.TENSOR})
+    producer = {o: n for n in nodes for o in n.output}
+    users: dict[str, list[onnx.NodeProto]] = {}
+    for n in nodes:
+        for i in n.input:
+            users.setdefault(i, []).append(n)
+
+    def is_scalar(name: str, value: float) -> bool:
+        v = consts.get(name)
+        return v is not None and v.size == 1 and abs(float(v.reshape(-1)[0]) - value) < 1e-4
+
+    def only_user(name: str, op: str) -> onnx.NodeProto | None:
+        u = users.get(name, [])
+        return u[0] if len(u) == 1 and u[0].op_type == op else None
+
+    def other_input(node: onnx.NodeProto, name: str) -> str | None:
+        rest = [i for i in node.input if i != name]
+        return rest[0] if len(rest) == 1 else None
+
+    drop: set[int] = set()
+    fused: dict[int, onnx.NodeProto] = {}
+    for erf in nodes:
+        if erf.op_type != "Erf":
+            continue
+        scale = producer.get(erf.input[0])
+        if scale is None or not ((scale.op_type == "Div" and is_scalar(scale.input[1], 2 ** 0.5))
+                                 or (scale.op_type == "Mul" and is_scalar(scale.input[1], 2 ** -0.5))):
+            continue
+        x = scale.input[0]
+        add = only_user(erf.output[0], "Add")
+        if add is None or not is_scalar(other_input(add, erf.output[0]) or "", 1.0):
+            continue
+        m1 = only_user(add.output[0], "Mul")
+        m2 = only_user(m1.output[0], "Mul") if m1 is not None else None
+        if m2 is None:
+            continue
+        o1, o2 = other_input(m1, add.output[0]), other_input(m2, m1.output[0])
+        if not ((is_scalar(o1 or "", 0.5) and o2 == x) or (o1 == x and is_scalar(o2 or "", 0.5))):
+            continue
+        if len(users.get(scale.output[0], [])) != 1:
+            continue
+        drop.update(id(n) for n in (scale, erf, add, m1))
+        fused[id(m2)] = helper.make_node("Gelu", [x], [m2.output[0]], name=m2.name + "_gelu", domain="com.microsoft")
+    if fused:
+        kept = [fused.get(id(n), n) for n in nodes if id(n) not in drop]
+        del g.node[:]
+        g.node.extend(kept)
+        if not any(o.domain == "com.microsoft" for o in model.opset_import):
+            model.opset_import.append(helper.make_opsetid("com.microsoft", 1))
+    return model, len(fused)
+
+
 def _export(module: nn.Module, example: tuple, path: Path, input_names: list[str], output_names: list[str],
             dynamic_shapes: dict, output_dims: dict[str, dict[int, str]]) -> Path:
     with _quiet(), torch.no_grad():
@@ -258,6 +322,8 @@ def _export(module: nn.Module, example: tuple, path: Path, input_names: list[str
         )
     model = _tidy(prog.model_proto, output_dims)
     onnx.checker.check_model(model, full_check=True)
+    model, _ = fuse_erf_gelu(model)
+    onnx.checker.check_model(model)
     onnx.save(model, str(path))
     return path
 
