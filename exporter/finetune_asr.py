@@ -178,12 +178,13 @@ def main(argv: list[str] | None = None) -> int:
                                           persistent_workers=a.workers > 0) if a.workers else data)
     metrics = (a.out / "metrics.jsonl").open("a")
 
-    def checkpoint(path: Path, val: dict | None) -> None:
+    def checkpoint(path: Path, val: dict | None, resumable: bool) -> None:
         st = copy.copy(base)
         st["asr"] = asr.state_dict()
         st["finetune"] = dict(step=step, best=best, of=str(a.checkpoint), base_step=base.get("step"),
-                              args={k: str(v) for k, v in vars(a).items()}, val=val,
-                              opt=opt.state_dict(), sched=sched.state_dict())
+                              args={k: str(v) for k, v in vars(a).items()}, val=val)
+        if resumable:   # best.pt is what ships: no optimiser state (it doubles the file)
+            st["finetune"].update(opt=opt.state_dict(), sched=sched.state_dict())
         tmp = path.with_suffix(".tmp")
         torch.save(st, tmp)
         tmp.replace(path)
@@ -214,14 +215,14 @@ def main(argv: list[str] | None = None) -> int:
             val = validate(asr, vset)
             if val["mean"] < best:
                 best = val["mean"]
-                checkpoint(a.out / "best.pt", val)
+                checkpoint(a.out / "best.pt", val, resumable=False)
             log.info("step %d val %s (best %.3f)", step, val, best)
         if step % 20 == 0 or val is not None:
             metrics.write(json.dumps({"step": step, "loss": round(float(np.mean(losses[-20:])), 4),
                                       "lr": sched.get_last_lr()[0], **({"val": val} if val else {})}) + "\n")
             metrics.flush()
         if step % a.ckpt_every == 0 or step == a.steps:
-            checkpoint(last, val)
+            checkpoint(last, val, resumable=True)
     metrics.close()
     log.info("done: best mean validation CER %.3f -> %s", best, a.out / "best.pt")
     return 0

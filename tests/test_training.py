@@ -107,7 +107,8 @@ def test_finetune_asr_smoke(tmp_path):
     assert rows[0]["step"] == 0 and rows[-1]["step"] == 3 and "val" in rows[-1]
     st = torch.load(tmp_path / "last.pt", weights_only=False)
     base = torch.load(ckpt, weights_only=False)
-    assert st["finetune"]["step"] == 3 and (tmp_path / "best.pt").exists()
+    assert st["finetune"]["step"] == 3 and "opt" in st["finetune"]
+    assert "opt" not in torch.load(tmp_path / "best.pt", weights_only=False)["finetune"]   # ships lean
     # the TTS is untouched, the ASR moved
     assert all(torch.equal(st["tts"][k], base["tts"][k]) for k in base["tts"])
     assert any(not torch.equal(st["asr"][k], base["asr"][k]) for k in base["asr"] if base["asr"][k].is_floating_point())
