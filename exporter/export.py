@@ -86,7 +86,8 @@ TOLERANCE = 1e-4  # fp32 ONNX vs torch, max abs
 MANIFEST = "artoo.json"
 TOKENS_FILE = "tokens.txt"
 CHECKPOINT_FILE = "artoo.pt"
-CHECKPOINT_KEEP = ("tts", "asr", "tts_cfg", "asr_cfg", "audio_cfg", "frame_cfg", "args", "step", "val")
+CHECKPOINT_KEEP = ("tts", "asr", "tts_cfg", "asr_cfg", "audio_cfg", "frame_cfg", "args", "step", "val",
+                   "duration_calibration", "finetune")
 
 # --quantize value -> manifest variant -> graph files
 VARIANTS = {"none": "fp32", "int8": "int8"}
@@ -160,7 +161,10 @@ def build_models(ck: dict) -> tuple[TTS, ASR]:
 
 def strip_checkpoint(ck: dict) -> dict:
     """Only what inference and provenance need (no optimiser / scheduler / RNG)."""
-    return {k: ck[k] for k in CHECKPOINT_KEEP if k in ck}
+    out = {k: ck[k] for k in CHECKPOINT_KEEP if k in ck}
+    if isinstance(out.get("finetune"), dict):
+        out["finetune"] = {k: v for k, v in out["finetune"].items() if k not in ("opt", "sched")}
+    return out
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -626,6 +630,9 @@ def build_manifest_base(ck: dict, ckpt_path: Path, ckpt_sha: str, source: Path, 
             "source": source.name,
             "trained_audio": _jsonable(ck.get("audio_cfg")),
             "trained_frame": _jsonable(ck.get("frame_cfg")),
+            # receiver fine-tune (exporter/finetune_asr.py): its step, validation and base step
+            "finetune": _jsonable({k: v for k, v in (ck.get("finetune") or {}).items()
+                                   if k in ("step", "val", "base_step", "best")}) or None,
         },
         "exporter": {"exporter": EXPORTER, "opset": OPSET, "ir_version": IR_VERSION, "torch": torch.__version__, "onnx": onnx.__version__,
                      "onnxruntime": ort.__version__},
