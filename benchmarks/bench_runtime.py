@@ -240,7 +240,7 @@ def _pf(ok: bool) -> str:
 def format_report(r: dict) -> str:
     tx, rx, cli = r["tx"], r["rx"], r["cli"]
     L = [f"Artoo edge runtime, 1 core (OMP_NUM_THREADS=1, ORT intra-op threads 1), "
-         f"models {r['models']} (step {r.get('step', '?')}), {r['machine']}",
+         f"models {r['models']} ({r.get('step', '?')}), {r['machine']}",
          f"  {'figure':<52} {'target':>9} {'measured':>12}"]
     L.append(f"  {'TX 20-char message (tokenise+TTS+GL+preamble), median':<52} {'<= 25 ms':>9} "
              f"{tx['total']['median_ms']:>9.1f} ms  {_pf(tx['total']['median_ms'] <= TARGETS['tx_ms'])}")
@@ -284,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
     RX_CMD = a.rx_cmd.split() if a.rx_cmd else None
     bundle = ModelBundle.load(a.models, threads=1)
     a.models = str(bundle.models_dir)
-    r = dict(models=str(bundle.models_dir), step=(bundle.manifest.get("checkpoint") or {}).get("step"),
+    r = dict(models=str(bundle.models_dir), step=bundle.provenance,
              machine=f"{os.cpu_count()} CPUs, load avg {os.getloadavg()[0]:.2f}")
     r["tx"] = bench_tx(bundle, a.runs)
     r["rx"] = bench_rx(bundle, a.runs)

@@ -500,7 +500,8 @@ def run_all(n: int = 100, seed: int = 0, models_dir: str | None = None,
     noise = run_noise_only(bundle, noise_s, seed) if noise_s > 0 else None
     models = getattr(bundle, "manifest", {}) or {}
     return dict(n=n, seed=seed, models=str(getattr(bundle, "models_dir", "")),
-                checkpoint=(models.get("checkpoint") or {}), conditions=results, noise=noise)
+                checkpoint=(models.get("checkpoint") or {}), provenance=getattr(bundle, "provenance", None),
+                conditions=results, noise=noise)
 
 
 # ----------------------------------------------------------------------------- report
@@ -512,7 +513,7 @@ def format_report(res: dict) -> str:
     lines = []
     ck = res.get("checkpoint") or {}
     lines.append(f"Artoo streams: {res['n']} messages per condition, seed {res['seed']}, "
-                 f"models {res['models']} (checkpoint step {ck.get('step', '?')})")
+                 f"models {res['models']} ({res.get('provenance') or 'step ' + str(ck.get('step', '?'))})")
     hdr = (f"{'condition':<16} {'channel':<38} {'N':>4} {'EM':>7} {'wrong':>7} {'dup':>4} "
            f"{'invalid':>7} {'lat p50':>8} {'lat p95':>8} {'RTF':>6}")
     lines += [hdr, "-" * len(hdr)]

@@ -213,6 +213,15 @@ class ModelBundle:
         """Greedy CTC decode of a log-mel: token ids (blanks and repeats collapsed)."""
         return ctc_greedy(np.argmax(self.asr_logits(mel), axis=-1).tolist())
 
+    @property
+    def provenance(self) -> str:
+        """Which training produced these graphs, for reports: "step 2100" or
+        "step 2100, receiver fine-tuned 2500 steps"."""
+        ck = self._manifest.get("checkpoint") or {}
+        out = f"step {ck.get('step', '?')}"
+        ft = ck.get("finetune") or {}
+        return out + (f", receiver fine-tuned {ft['step']} steps" if ft.get("step") else "")
+
     def __repr__(self) -> str:
         step = (self._manifest.get("checkpoint") or {}).get("step")
         return f"ModelBundle({str(self._dir)!r}, variant={self._variant!r}, step={step}, threads={self._threads})"
