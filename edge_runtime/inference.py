@@ -216,11 +216,14 @@ class ModelBundle:
     @property
     def provenance(self) -> str:
         """Which training produced these graphs, for reports: "step 2100" or
-        "step 2100, receiver fine-tuned 2500 steps"."""
+        "step 2100, receiver fine-tuned 2500 + 1000 steps" (one per stage)."""
         ck = self._manifest.get("checkpoint") or {}
         out = f"step {ck.get('step', '?')}"
-        ft = ck.get("finetune") or {}
-        return out + (f", receiver fine-tuned {ft['step']} steps" if ft.get("step") else "")
+        steps, ft = [], ck.get("finetune") or {}
+        while isinstance(ft, dict) and ft.get("step"):
+            steps.insert(0, str(ft["step"]))
+            ft = ft.get("previous")
+        return out + (f", receiver fine-tuned {' + '.join(steps)} steps" if steps else "")
 
     def __repr__(self) -> str:
         step = (self._manifest.get("checkpoint") or {}).get("step")

@@ -632,7 +632,7 @@ def build_manifest_base(ck: dict, ckpt_path: Path, ckpt_sha: str, source: Path, 
             "trained_frame": _jsonable(ck.get("frame_cfg")),
             # receiver fine-tune (exporter/finetune_asr.py): its step, validation and base step
             "finetune": _jsonable({k: v for k, v in (ck.get("finetune") or {}).items()
-                                   if k in ("step", "val", "base_step", "best")}) or None,
+                                   if k in ("step", "val", "base_step", "best", "previous")}) or None,
         },
         "exporter": {"exporter": EXPORTER, "opset": OPSET, "ir_version": IR_VERSION, "torch": torch.__version__, "onnx": onnx.__version__,
                      "onnxruntime": ort.__version__},

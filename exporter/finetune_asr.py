@@ -43,7 +43,7 @@ from .train import ctc, framed, pad_stack, receive_window
 
 log = logging.getLogger("artoo.finetune")
 
-VAL_CHANNELS = ("train", "harsh", "rt60_1.2s")
+VAL_CHANNELS = ("train", "harsh", "rt60_1.2s", "random_ids")
 
 
 def token_audio_cache(tts: TTS, payloads: list[list[int]], seed: int, progress: bool = True) -> list[tuple[list[int], np.ndarray]]:
@@ -63,8 +63,17 @@ def token_audio_cache(tts: TTS, payloads: list[list[int]], seed: int, progress: 
     return out
 
 
+def random_payloads(n: int, seed: int) -> list[list[int]]:
+    """Uniformly random payloads over every payload id (UNK excluded), 5-40
+    tokens: every token and token pair, not just what the corpus favours, so the
+    adaptation cannot forget a rarely used command."""
+    rng = np.random.default_rng([seed, 99])
+    ids = [i for i in range(vocab.SPACE, vocab.VOCAB_SIZE) if i != vocab.UNK]
+    return [[int(x) for x in rng.choice(ids, size=int(rng.integers(5, 41)))] for _ in range(n)]
+
+
 def draw_channel(rng: np.random.Generator, kind: str) -> ch.ChannelParams:
-    if kind == "train":
+    if kind in ("train", "random_ids"):
         return ch.sample_channel(rng)
     if kind == "harsh":
         return ch.sample_harsh_channel(rng)
@@ -96,12 +105,14 @@ class Batches(torch.utils.data.IterableDataset):
             yield mel, mel_len, tok, tok_len
 
 
-def validation_set(cache: list, seed: int = 11) -> dict[str, list[tuple[list[int], np.ndarray]]]:
-    """Fixed channel draws: the same mels every validation."""
+def validation_set(cache: list, random_cache: list, seed: int = 11) -> dict[str, list[tuple[list[int], np.ndarray]]]:
+    """Fixed channel draws: the same mels every validation. "random_ids" is the
+    co-training channel on uniformly random payloads."""
     out = {}
     for kind in VAL_CHANNELS:
         rng = np.random.default_rng([seed, len(kind)])
-        out[kind] = [(seq, receive_window(wav, draw_channel(rng, kind), rng)) for seq, wav in cache]
+        items = random_cache if kind == "random_ids" else cache
+        out[kind] = [(seq, receive_window(wav, draw_channel(rng, kind), rng)) for seq, wav in items]
     return out
 
 
@@ -130,6 +141,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=3e-4, help="AdamW peak lr (cosine to 0, 100 warm-up steps)")
     p.add_argument("--p-harsh", type=float, default=0.5, help="fraction of items from the harsh channel")
     p.add_argument("--cache", type=int, default=2000, help="training messages whose audio is cached")
+    p.add_argument("--random-frac", type=float, default=0.4,
+                   help="fraction of the cached messages that are uniformly random payloads (random_payloads)")
     p.add_argument("--val-size", type=int, default=64)
     p.add_argument("--val-every", type=int, default=250)
     p.add_argument("--ckpt-every", type=int, default=100)
@@ -171,8 +184,11 @@ def main(argv: list[str] | None = None) -> int:
         log.info("resumed at step %d (best %.3f)", step, best)
 
     corpus = build_corpus()
-    cache = token_audio_cache(tts, corpus["train"][: a.cache], a.seed, not a.quiet)
-    vset = validation_set(token_audio_cache(tts, corpus["val"][: a.val_size], a.seed + 1, False))
+    n_random = int(round(a.cache * a.random_frac))
+    payloads = corpus["train"][: a.cache - n_random] + random_payloads(n_random, a.seed)
+    cache = token_audio_cache(tts, payloads, a.seed, not a.quiet)
+    vset = validation_set(token_audio_cache(tts, corpus["val"][: a.val_size], a.seed + 1, False),
+                          token_audio_cache(tts, random_payloads(a.val_size, a.seed + 1000), a.seed + 2, False))
     data = Batches(cache, a.batch_size, a.seed + step, a.p_harsh)
     it = iter(torch.utils.data.DataLoader(data, batch_size=None, num_workers=a.workers,
                                           persistent_workers=a.workers > 0) if a.workers else data)
@@ -183,6 +199,8 @@ def main(argv: list[str] | None = None) -> int:
         st["asr"] = asr.state_dict()
         st["finetune"] = dict(step=step, best=best, of=str(a.checkpoint), base_step=base.get("step"),
                               args={k: str(v) for k, v in vars(a).items()}, val=val)
+        if isinstance(base.get("finetune"), dict):   # a fine-tune of a fine-tune: keep the chain
+            st["finetune"]["previous"] = {k: v for k, v in base["finetune"].items() if k not in ("opt", "sched")}
         if resumable:   # best.pt is what ships: no optimiser state (it doubles the file)
             st["finetune"].update(opt=opt.state_dict(), sched=sched.state_dict())
         tmp = path.with_suffix(".tmp")
