@@ -24,7 +24,7 @@ from typing import Iterator
 
 import numpy as np
 
-from .vocab import BLANK
+from .vocab import ctc_greedy
 
 __all__ = ["flipped_paths", "max_candidates", "POOL", "MAX_FLIPS"]
 
@@ -35,11 +35,6 @@ MAX_FLIPS = 2    # at most this many of them switched at once
 def max_candidates(pool: int = POOL, max_flips: int = MAX_FLIPS) -> int:
     """Upper bound on the candidate paths :func:`flipped_paths` yields."""
     return sum(comb(pool, k) for k in range(1, max_flips + 1))
-
-
-def _collapse(path: np.ndarray) -> tuple[int, ...]:
-    keep = np.concatenate(([True], path[1:] != path[:-1])) & (path != BLANK)
-    return tuple(path[keep].tolist())
 
 
 def flipped_paths(logp: np.ndarray, pool: int = POOL,
@@ -66,11 +61,11 @@ def flipped_paths(logp: np.ndarray, pool: int = POOL,
               for k in range(1, int(max_flips) + 1)
               for c in itertools.combinations(frames.tolist(), k)]
     combos.sort(key=lambda kc: kc[0])
-    seen = {_collapse(best)}
+    seen = {tuple(ctc_greedy(best))}
     for _, c in combos:
         path = best.copy()
         path[list(c)] = second[list(c)]
-        key = _collapse(path)
+        key = tuple(ctc_greedy(path))
         if key in seen:
             continue
         seen.add(key)

@@ -59,6 +59,9 @@ __all__ = ["Message", "Receiver", "max_window_samples"]
 
 SR = AUDIO.sample_rate
 HOP = AUDIO.hop
+# Window shifts (samples) the failure recovery re-decodes (Receiver._recover):
+# the STFT grid falls differently on the chips.
+RECOVER_SHIFTS = (-HOP // 2, HOP // 2, -HOP // 4, HOP // 4)
 
 
 def max_window_samples() -> int:
@@ -235,8 +238,6 @@ class Receiver:
         self.quiet_hops = int(round(0.15 * SR / HOP))         # silence that ends the tokens
         self.tail_pad = int(round(0.08 * SR))                 # kept after the last loud hop
         self.max_sos = int(round(0.3 * SR))                   # SOS must be emitted this early
-        # window shifts (samples) the failure recovery re-decodes (see _recover)
-        self.recover_shifts = (-HOP // 2, HOP // 2, -HOP // 4, HOP // 4) if recover else ()
         self.recover = bool(recover)
         # ASR input cap (after undoing drift): the model window plus the tail
         self.max_model_samples = FRAME.max_tts_frames * HOP + int(round(FRAME.tail_s * SR))
@@ -536,14 +537,14 @@ class Receiver:
     def _recover(self, p: _Pending) -> _Attempt | None:
         """Last chance for a detection none of whose decodes passed: CRC-aided
         list decoding (crc_search) of the best window, then of that window
-        moved by half and a quarter hop either way (the STFT grid falls
-        differently on the chips). Bounded: at most len(recover_shifts) + 1
-        windows x crc_search.max_candidates() candidate paths."""
+        moved by RECOVER_SHIFTS (half and a quarter hop either way). Bounded:
+        at most len(RECOVER_SHIFTS) + 1 windows x crc_search.max_candidates()
+        candidate paths."""
         base = p.best
         if not self.recover or base is None or base.logp is None:
             return None
         windows = [base]
-        for s in self.recover_shifts:
+        for s in RECOVER_SHIFTS:
             if p.token_start + s < self._buf_start:
                 continue
             att = self._decode(p, base.length, s)

@@ -25,15 +25,11 @@ def _posteriors(tokens: list[int], wrong_at: int | None = None, wrong: int | Non
     return lp
 
 
-def _collapse(path: np.ndarray) -> list[int]:
-    return vocab.ctc_greedy(path)
-
-
 def test_candidates_are_distinct_bounded_and_exclude_greedy():
     rng = np.random.default_rng(0)
     lp = rng.normal(size=(60, vocab.VOCAB_SIZE)).astype(np.float32)
-    greedy = tuple(_collapse(lp.argmax(1)))
-    seen = [tuple(_collapse(p)) for p in crc_search.flipped_paths(lp)]
+    greedy = tuple(vocab.ctc_greedy(lp.argmax(1)))
+    seen = [tuple(vocab.ctc_greedy(p)) for p in crc_search.flipped_paths(lp)]
     assert 0 < len(seen) <= crc_search.max_candidates() == 55
     assert len(set(seen)) == len(seen) and greedy not in seen
 
@@ -52,8 +48,8 @@ def test_one_near_miss_substitution_is_found():
     crc_pos = len(tokens) - 2
     wrong = framing.digit((tokens[crc_pos] - framing.DIGIT_BASE + 1) % 64)
     lp = _posteriors(tokens, wrong_at=crc_pos, wrong=wrong)
-    assert framing.parse_segment(_collapse(lp.argmax(1))) is None
-    hits = [framing.parse_segment(_collapse(p)) for p in crc_search.flipped_paths(lp)]
+    assert framing.parse_segment(vocab.ctc_greedy(lp.argmax(1))) is None
+    hits = [framing.parse_segment(vocab.ctc_greedy(p)) for p in crc_search.flipped_paths(lp)]
     hits = [h for h in hits if h is not None]
     assert hits and vocab.decode(hits[0].payload) == "<STOP> go"
 
