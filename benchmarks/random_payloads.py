@@ -3,11 +3,10 @@ every token, not just what the corpus favours?
 
     python benchmarks/random_payloads.py [--n 300] [--seed 5] [--models DIR [DIR ...]]
 
-Each segment is a uniformly random payload (every payload id but UNK, 5-40
-tokens), framed, spoken by the first models directory's TTS (8-iteration
-Griffin-Lim, as the transmitter plays it) and decoded from the oracle window
-(exporter.measure's window at the first token) by each directory's ASR, no
-channel. Prints the segments that fail (CRC or payload) per ASR and the tokens
+Each segment is a uniformly random payload (exporter.corpus.random_payload),
+framed, spoken by the first models directory's TTS through Griffin-Lim
+(exporter.measure.token_audio) and decoded from the oracle window
+(exporter.measure.decode_window) by each directory's ASR, no channel. Prints the segments that fail (CRC or payload) per ASR and the tokens
 most often missing from the failed ones. Several directories compare receivers
 on identical audio (their TTS must be the same).
 """
@@ -25,16 +24,10 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from edge_runtime import framing, vocab  # noqa: E402
-from edge_runtime.griffinlim import vocode  # noqa: E402
 from edge_runtime.inference import ModelBundle  # noqa: E402
-from edge_runtime.mel import logmel, normalize_rms  # noqa: E402
-from edge_runtime.preamble import assemble, message_offset  # noqa: E402
-from edge_runtime.transmitter import _peak_normalize  # noqa: E402
-
-
-def random_payload(rng: np.random.Generator) -> list[int]:
-    ids = [i for i in range(vocab.SPACE, vocab.VOCAB_SIZE) if i != vocab.UNK]
-    return [int(x) for x in rng.choice(ids, size=int(rng.integers(5, 41)))]
+from edge_runtime.preamble import assemble  # noqa: E402
+from exporter.corpus import random_payload  # noqa: E402
+from exporter.measure import decode_window, token_audio  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -50,11 +43,9 @@ def main(argv: list[str] | None = None) -> int:
     for i in range(a.n):
         payload = random_payload(rng)
         seg = framing.encode_message(payload, i % 64)[0]
-        wav = assemble(_peak_normalize(vocode(bundles[0].tts_mel(seg))))
-        start = message_offset()
-        mel = logmel(normalize_rms(wav[start : start + len(seg) * 960 + 2400]))
+        wav = assemble(token_audio(bundles[0], seg, "tts_wav"))
         for k, b in enumerate(bundles):
-            toks = vocab.ctc_greedy(b.asr_logits(mel).argmax(-1))
+            toks, _ = decode_window(b, wav, 0.0, len(seg))
             got = framing.parse_segment(toks)
             if got is None or list(got.payload) != payload:
                 fails[k] += 1

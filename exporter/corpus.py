@@ -75,6 +75,13 @@ def make_message(rng: np.random.Generator) -> list[int]:
             return ids
 
 
+def random_payload(rng: np.random.Generator) -> list[int]:
+    """A uniformly random payload over every payload id (UNK excluded), 5-40
+    tokens: every token and token pair, not just what the corpus favours."""
+    ids = [i for i in range(vocab.SPACE, vocab.VOCAB_SIZE) if i != vocab.UNK]
+    return [int(x) for x in rng.choice(ids, size=int(rng.integers(5, 41)))]
+
+
 def build_corpus(n: int = 15_000, seed: int = 1234) -> dict[str, list[list[int]]]:
     rng = np.random.default_rng(seed)
     msgs = [make_message(rng) for _ in range(n)]

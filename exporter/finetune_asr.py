@@ -36,7 +36,7 @@ from edge_runtime import vocab
 from edge_runtime.griffinlim import vocode
 
 from . import channel as ch
-from .corpus import build_corpus
+from .corpus import build_corpus, random_payload
 from .metrics import corpus_cer
 from .models import ASR, TTS, ASRConfig, TTSConfig
 from .train import ctc, framed, pad_stack, receive_window
@@ -64,12 +64,10 @@ def token_audio_cache(tts: TTS, payloads: list[list[int]], seed: int, progress: 
 
 
 def random_payloads(n: int, seed: int) -> list[list[int]]:
-    """Uniformly random payloads over every payload id (UNK excluded), 5-40
-    tokens: every token and token pair, not just what the corpus favours, so the
-    adaptation cannot forget a rarely used command."""
+    """n corpus.random_payload draws, so the adaptation cannot forget a rarely
+    used command."""
     rng = np.random.default_rng([seed, 99])
-    ids = [i for i in range(vocab.SPACE, vocab.VOCAB_SIZE) if i != vocab.UNK]
-    return [[int(x) for x in rng.choice(ids, size=int(rng.integers(5, 41)))] for _ in range(n)]
+    return [random_payload(rng) for _ in range(n)]
 
 
 def draw_channel(rng: np.random.Generator, kind: str) -> ch.ChannelParams:
