@@ -202,20 +202,37 @@ def _test_split() -> tuple[tuple[int, ...], ...]:
 
 def test_messages(n: int, seed: int = 0, distinct: bool = True) -> list[str]:
     """``n`` messages (text) drawn from the held-out corpus split, seeded."""
+    return [vocab.decode(ids) for ids in test_payloads(n, seed, random_frac=0.0, distinct=distinct)]
+
+
+def test_payloads(n: int, seed: int = 0, random_frac: float = 0.5,
+                  distinct: bool = True) -> list[list[int]]:
+    """``n`` payloads (token ids): ``random_frac`` of them uniformly random
+    (:func:`exporter.corpus.random_payload`, on a seed stream the fine-tune
+    never drew from), the rest from the held-out corpus split, interleaved."""
+    from exporter.corpus import random_payload
+
+    n_rand = int(round(n * random_frac))
     test = _test_split()
     rng = np.random.default_rng(seed)
-    out: list[str] = []
+    corpus: list[list[int]] = []
     seen: set[str] = set()
     for i in rng.permutation(len(test)):
         text = vocab.decode(test[int(i)])
         if distinct and text in seen:
             continue
         seen.add(text)
-        out.append(text)
-        if len(out) == n:
-            return out
-    if len(out) < n:   # more than the split holds: allow repeats
-        out += [out[i % len(out)] for i in range(n - len(out))]
+        corpus.append(list(test[int(i)]))
+        if len(corpus) == n - n_rand:
+            break
+    while len(corpus) < n - n_rand:   # more than the split holds: allow repeats
+        corpus.append(corpus[len(corpus) % max(1, len(corpus))])
+    rrng = np.random.default_rng([seed, 2026, 12, 16])   # not the fine-tune's [seed, 99]
+    rand = [random_payload(rrng) for _ in range(n_rand)]
+    out: list[list[int]] = []
+    for k in range(n):
+        src = rand if (k % 2 == 1 and rand) or not corpus else corpus
+        out.append(src.pop(0))
     return out
 
 
@@ -228,11 +245,17 @@ class Condition:
     room: bool = False            # convolve each transmission with a realdata RIR
     drift: float = 0.0            # receiver clock (1 + drift) x the sender's
     clip: float | None = None     # hard clip level (the token audio peaks at 0.9)
+    rt60: float | None = None     # synthetic diffuse tail (exporter.channel.exp_rir), tail energy = direct
+    noise_file: str | None = None # one real recording instead of the loop over all 12
 
     def describe(self) -> str:
         bits = []
         if self.room:
             bits.append("measured rooms")
+        if self.rt60:
+            bits.append(f"diffuse RT60 {self.rt60:g} s")
+        if self.noise_file:
+            bits.append(Path(self.noise_file).stem.replace("noise_", ""))
         if self.clip is not None:
             bits.append(f"hard clip {self.clip:g}")
         if self.drift:
@@ -243,13 +266,42 @@ class Condition:
 
 
 CONDITIONS: dict[str, Condition] = {c.name: c for c in [
+    Condition("clean"),
+    Condition("mixed_-10dB", snr_db=-10.0),
+    Condition("mixed_-5dB", snr_db=-5.0),
     Condition("mixed_0dB", snr_db=0.0),
     Condition("mixed_5dB", snr_db=5.0),
     Condition("room_real_10dB", snr_db=10.0, noise="real", room=True),
     Condition("drift+2%", snr_db=10.0, drift=0.02),
     Condition("drift-2%", snr_db=10.0, drift=-0.02),
     Condition("clip", snr_db=10.0, clip=0.25),
+    Condition("reverb_rt60_2.5s", rt60=2.5),
 ]}
+
+
+def real_noise_conditions(snr_db: float = 0.0) -> dict[str, Condition]:
+    """One condition per real noise recording (``real_0dB:<name>``)."""
+    out = {}
+    for rel in noise_files():
+        name = Path(rel).stem.replace("noise_", "")
+        c = Condition(f"real_{snr_db:g}dB:{name}", snr_db=snr_db, noise="real", noise_file=rel)
+        out[c.name] = c
+    return out
+
+
+def resolve_conditions(names: Sequence[str] | None) -> list[Condition]:
+    """Condition names; ``real_0dB`` expands to every recording."""
+    out: list[Condition] = []
+    for name in (names or list(CONDITIONS)):
+        if name in CONDITIONS:
+            out.append(CONDITIONS[name])
+        elif name == "real_0dB":
+            out += list(real_noise_conditions(0.0).values())
+        elif name.startswith("real_0dB:") and name in real_noise_conditions(0.0):
+            out.append(real_noise_conditions(0.0)[name])
+        else:
+            raise KeyError(name)
+    return out
 
 
 @dataclass
@@ -274,24 +326,27 @@ class Stream:
 
 
 class Synth:
-    """Transmitter front with a cache: each distinct text is synthesised once.
+    """Transmitter front with a cache: each distinct payload is synthesised once.
 
-    Message ids are fixed (the k-th distinct text gets id k mod 64) instead of
-    ``framing.new_msg_id``'s process-wide counter, so a stream's audio does not
-    depend on what else the process synthesised before (test order)."""
+    Sequence numbers are fixed by the order of first use (a counter of this
+    object, not the state file), so a stream's audio does not depend on what
+    else the process or the machine sent before."""
 
     def __init__(self, tx: Any) -> None:
         self.tx = tx
-        self._cache: dict[str, tuple[np.ndarray, int]] = {}
+        self._cache: dict[tuple[int, ...], tuple[np.ndarray, int]] = {}
+        self._next_seq = 0
 
-    def __call__(self, text: str) -> tuple[np.ndarray, int]:
+    def __call__(self, ids: Sequence[int] | str) -> tuple[np.ndarray, int]:
         """(transmission audio, samples from its start to the end of its tokens)."""
-        hit = self._cache.get(text)
+        key = tuple(self.tx.encode(ids) if isinstance(ids, str) else ids)
+        hit = self._cache.get(key)
         if hit is None:
-            wav = self.tx.synthesize_ids(self.tx.encode(text), msg_id=len(self._cache) % 64)
-            end = len(wav) - int(round(0.15 * SR))       # the transmission's 0.15 s tail
+            wav = self.tx.synthesize_ids(list(key), seq=self._next_seq)
+            self._next_seq = self.tx.last_seq + 1
+            end = len(wav) - int(round(FRAME.tail_s * SR))   # the transmission's tail
             hit = (wav, end)
-            self._cache[text] = hit
+            self._cache[key] = hit
         return hit
 
 
@@ -306,8 +361,9 @@ def build_stream(synth: Synth, texts: Sequence[str], cond: Condition, seed: int 
     sent: list[Sent] = []
     pos = int(LEAD_IN_S * SR)
     off = int(round(FRAME.lead_s * SR))       # transmission start -> chirp start
-    for k, text in enumerate(texts):
-        wav, end = synth(text)
+    for k, msg in enumerate(texts):
+        text = msg if isinstance(msg, str) else vocab.decode(msg)
+        wav, end = synth(msg)
         rir = None
         if cond.clip is not None:
             wav = ch.hard_clip(wav, cond.clip)
@@ -317,6 +373,10 @@ def build_stream(synth: Synth, texts: Sequence[str], cond: Condition, seed: int 
             wav = _fftconv(wav, load_rir(rir))
             # Every reverberant transmission at the dry one's active power, so the
             # SNR holds per message whatever the room's gain.
+            wav = wav * np.float32(np.sqrt(dry / max(ch.active_power(wav), 1e-20)))
+        if cond.rt60:
+            dry = ch.active_power(wav)
+            wav = _fftconv(wav, ch.exp_rir(cond.rt60, delay_s=0.02, rng=rng))
             wav = wav * np.float32(np.sqrt(dry / max(ch.active_power(wav), 1e-20)))
         pieces.append((pos, wav))
         sent.append(Sent(text, (pos + off) / SR, (pos + end) / SR, rir))
@@ -334,7 +394,7 @@ def build_stream(synth: Synth, texts: Sequence[str], cond: Condition, seed: int 
     if cond.snr_db is not None:
         ps = ch.active_power(x)
         if cond.noise == "real":
-            loop = NoiseLoop(rng)
+            loop = NoiseLoop(rng, [cond.noise_file] if cond.noise_file else None)
             noise = loop.read(len(x))
             sources += sorted(loop.used)
         else:
@@ -482,24 +542,25 @@ def run_noise_only(bundle: Any, seconds: float = 60.0, seed: int = 0) -> dict:
 
 def run_all(n: int = 100, seed: int = 0, models_dir: str | None = None,
             conditions: Sequence[str] | None = None, noise_s: float = 60.0,
-            bundle: Any = None, log: Any = None) -> dict:
+            bundle: Any = None, log: Any = None, fec: int = 2,
+            random_frac: float = 0.5) -> dict:
     from edge_runtime import Transmitter
 
     bundle = bundle if bundle is not None else load_bundle(models_dir)
-    synth = Synth(Transmitter(bundle=bundle))
-    texts = test_messages(n, seed)
-    names = list(conditions or CONDITIONS)
+    synth = Synth(Transmitter(bundle=bundle, fec=fec))
+    texts = test_payloads(n, seed, random_frac=random_frac)
     results = []
-    for name in names:
+    for cond in resolve_conditions(conditions):
+        name = cond.name
         t0 = time.perf_counter()
-        r = run_condition(bundle, synth, texts, CONDITIONS[name], seed)
+        r = run_condition(bundle, synth, texts, cond, seed)
         results.append(r)
         if log:
             log(f"  {name}: EM {r['em_rate']:.1%}, wrong-valid {r['wrong_valid']}, "
                 f"{time.perf_counter() - t0:.0f} s")
     noise = run_noise_only(bundle, noise_s, seed) if noise_s > 0 else None
     models = getattr(bundle, "manifest", {}) or {}
-    return dict(n=n, seed=seed, models=str(getattr(bundle, "models_dir", "")),
+    return dict(n=n, seed=seed, fec=fec, random_frac=random_frac, models=str(getattr(bundle, "models_dir", "")),
                 checkpoint=(models.get("checkpoint") or {}), provenance=getattr(bundle, "provenance", None),
                 conditions=results, noise=noise)
 
@@ -512,21 +573,29 @@ def _pct(x: float) -> str:
 def format_report(res: dict) -> str:
     lines = []
     ck = res.get("checkpoint") or {}
-    lines.append(f"Artoo streams: {res['n']} messages per condition, seed {res['seed']}, "
+    lines.append(f"Artoo streams: {res['n']} messages per condition "
+                 f"({100 * res.get('random_frac', 0):.0f}% uniformly random payloads), --fec {res.get('fec')}, "
+                 f"seed {res['seed']}, "
                  f"models {res['models']} ({res.get('provenance') or 'step ' + str(ck.get('step', '?'))})")
-    hdr = (f"{'condition':<16} {'channel':<38} {'N':>4} {'EM':>7} {'wrong':>7} {'dup':>4} "
+    hdr = (f"{'condition':<22} {'channel':<38} {'N':>4} {'EM':>7} {'wrong':>7} {'dup':>4} "
            f"{'invalid':>7} {'lat p50':>8} {'lat p95':>8} {'RTF':>6}")
     lines += [hdr, "-" * len(hdr)]
     for r in res["conditions"]:
         p50 = "-" if r["latency_p50_s"] is None else f"{r['latency_p50_s']:.2f} s"
         p95 = "-" if r["latency_p95_s"] is None else f"{r['latency_p95_s']:.2f} s"
-        lines.append(f"{r['condition']:<16} {r['describe']:<38} {r['n']:>4} {_pct(r['em_rate']):>7} "
+        lines.append(f"{r['condition']:<22} {r['describe']:<38} {r['n']:>4} {_pct(r['em_rate']):>7} "
                      f"{_pct(r['wrong_rate']):>7} {r['duplicates']:>4} {r['invalid']:>7} "
                      f"{p50:>8} {p95:>8} {r['rtf']:>6.3f}")
     for r in res["conditions"]:
         if "per_room_em" in r:
             rooms = ", ".join(f"{k.replace('rir_', '')} {100 * v:.0f}%" for k, v in r["per_room_em"].items())
             lines.append(f"  {r['condition']} per room: {rooms}")
+    real = [r for r in res["conditions"] if r["condition"].startswith("real_0dB:")]
+    if real:
+        em, n = sum(r["em"] for r in real), sum(r["n"] for r in real)
+        worst = min(real, key=lambda r: r["em_rate"])
+        lines.append(f"  real noise 0 dB overall: {em}/{n} = {_pct(em / n).strip()}, "
+                     f"worst {worst['condition']} {_pct(worst['em_rate']).strip()}")
     noise = res.get("noise")
     if noise:
         lines.append(f"{'noise_only':<16} {'real noise alone (12 recordings)':<38} "
@@ -562,16 +631,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--conditions", default=None,
                     help="comma-separated subset of: " + ", ".join(CONDITIONS).replace("%", "%%"))
     ap.add_argument("--noise-s", type=float, default=60.0, help="seconds of noise alone (0: skip)")
+    ap.add_argument("--fec", type=int, default=2, choices=(1, 2, 3), help="transmitter FEC level (default 2)")
+    ap.add_argument("--random-frac", type=float, default=0.5,
+                    help="share of uniformly random payloads beside corpus messages (default 0.5)")
     ap.add_argument("--json", metavar="FILE", help="also write the full results as JSON")
     ap.add_argument("-q", "--quiet", action="store_true")
     a = ap.parse_args(argv)
     conds = [c.strip() for c in a.conditions.split(",")] if a.conditions else None
-    for c in conds or []:
-        if c not in CONDITIONS:
-            ap.error(f"unknown condition {c!r}; choose from {', '.join(CONDITIONS)}")
+    try:
+        resolve_conditions(conds)
+    except KeyError as e:
+        ap.error(f"unknown condition {e}; choose from {', '.join(CONDITIONS)}, real_0dB[:name]")
     log = None if a.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     t0 = time.perf_counter()
-    res = run_all(a.n, a.seed, a.models, conds, a.noise_s, log=log)
+    res = run_all(a.n, a.seed, a.models, conds, a.noise_s, log=log, fec=a.fec,
+                  random_frac=a.random_frac)
     res["wall_s"] = time.perf_counter() - t0
     print(format_report(res))
     if a.json:

@@ -1,94 +1,233 @@
-"""Segment framing for Artoo messages (the paper has none).
+"""Frame v2: the link layer of an Artoo transmission.
 
-A message (token ids 4..127 from :func:`edge_runtime.vocab.encode`) is split
-into segments of at most ``FRAME.max_payload_tokens`` (40) payload tokens.
-Each segment goes on the air as its own transmission (preamble + tokens)::
+A message (payload token ids from :func:`edge_runtime.vocab.encode`) goes on
+the air as one or more *segments*, each behind its own chirp::
 
-    SOS  MSGID  SEGIDX  SEGCOUNT  payload(1..40)  CRC_a  CRC_b  CRC_c  EOS
-     2   digit  digit   digit     ids 4..127      digit  digit  digit   3
+    SOS  [ header | payload | extras ]  [ parity ]  EOS
+          <------- data, d symbols ------>  r symbols
 
-*Digit tokens* carry a base-64 digit d (0..63) as token id ``6 + d`` (ids
-6..69). They reuse ordinary letter/digit/punctuation/reserved ids; their
-meaning is purely positional, so no vocabulary slots are spent on framing.
+Every symbol between SOS and EOS is a token id, and the token ids 0..127 are
+the elements of GF(2^7) (:mod:`edge_runtime.rs`): data and parity form one
+systematic Reed-Solomon codeword of length ``d + r``. Each FEC level has its
+own generator roots (:data:`FIRST_ROOT`), so the receiver can try every level
+without a level field in the header.
 
-* MSGID (0..63) tells segments of different messages apart
-  (:func:`new_msg_id`).
-* SEGIDX is the 0-based segment index, SEGCOUNT is the segment count minus 1,
-  sent rotated by 32 (digit (count - 1 + 32) mod 64) so that a one-segment
-  frame does not repeat a token in its header; a message has at most 64 segments = 2560 payload tokens (a 1,500-character
-  message needs 38).
-* CRC = CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no final
-  xor) over the bytes ``[MSGID, SEGIDX, SEGCOUNT, *payload]`` where the three
-  header fields are the digit *values* (0..63) and payload ids are the token
-  ids (4..127), one byte each. It is sent most significant digit first in
-  three base-64 digits (18 bits); the top two bits are always zero, so
-  ``CRC_a`` (bits 17..12) must be a digit 0..15.
+Header (base-64 *digits*, token id ``6 + value``):
 
-Why this layout: the ASR can drop, insert or substitute tokens. A 16-bit CRC
-detects every error burst of <= 16 bytes, in particular every single-token
-substitution, and any other corruption is accepted with probability about
-2^-16 per candidate span; the structural checks (digit ranges, CRC_a <= 3,
-SEGIDX <= SEGCOUNT, no framing ids inside, payload ids 4..127) reject a
-further large fraction of random token strings first (a random in-range span
-of the right shape passes only with probability ~ 2^-16 * 1/4 * 1/2), so a
-garbled segment is delivered as a wrong message far less than once in 10^5
-received segments. This module does not correct errors; the receiver's bounded
-CRC-aided list search (edge_runtime.crc_search) may try up to a few hundred
-near-greedy candidates for a failed window, which keeps the wrong-valid rate
-per failed window below ~1e-3 by the same arithmetic. A missing segment means the
-message is not delivered (the application retransmits).
+* single segment: ``SENDER  DEST  FLAGS|SEQ``;
+* segmented: ``SENDER  DEST  FLAGS|SEQ  INDEX  COUNT-1  SALT``.
 
-Known limitation: segments are tied together only by MSGID (6 bits) and
-SEGCOUNT. A sender must not reuse a MSGID for a different message of the
-same segment count within ``Reassembler.timeout_s``; :func:`new_msg_id` makes
-consecutive ids differ. The reassembler restarts a partial message when it
-sees a *different* valid payload for a segment index it already holds, which
-catches most reuse.
+``SENDER`` 0..63; ``DEST`` 0..62, or 63 = broadcast; the third digit is
+``segmented << 5 | authenticated << 4 | seq mod 16``. The sequence number is
+per sender and survives across processes (:mod:`edge_runtime.seqstate`), so
+two ``artoo-tx`` calls with the same text are two messages; receivers drop
+duplicates by (sender, seq) only.
+
+Extras, in the *last* segment only: a segmented message carries a CRC-16 over
+the whole message (3 digits) so that segments of different messages can never
+be delivered as one; an authenticated message carries seq bits 4..15
+(2 digits) and a 36-bit truncated HMAC-SHA256 tag (6 digits, :mod:`.auth`).
+
+Why SOS and EOS stay: without them the shipped ASR (trained on SOS..EOS frames)
+hallucinates an SOS over the first token and an EOS over the last (token error
+rate at -5 dB 3.9% with both, 17.4% without; benchmarks/frame_layout.py). They
+are never parity symbols.
+
+Speakable symbols. The ASR cannot emit blank (0) or pad (1) and never learnt
+unk (5); SOS/EOS delimit the span. A parity symbol is arbitrary, so the
+transmitter *salts* the codeword: it advances the sequence number (single
+segment) or the SALT digit (segmented) until every parity symbol is speakable
+(p ~ (123/128)^r per try; 1.7 tries on average at r = 12). A decoded codeword
+with an unspeakable symbol is rejected.
+
+Parity and the FEC level (``--fec``). ``r = CHECK_SYMBOLS + c`` where the
+decoder spends at most ``c`` on corrections (an erasure costs 1, an error 2)
+and never touches the ``CHECK_SYMBOLS`` = 4 check symbols:
+
+==========  ======================  =====================================
+level       c (correction symbols)  payload tokens per segment (single)
+==========  ======================  =====================================
+1 light     2 + d // 10             33
+2 default   4 + d // 4              27
+3 strong    6 + d                   15
+==========  ======================  =====================================
+
+False-accept budget (what a *wrong* valid segment costs). A bounded-distance
+decoder of radius c accepts a uniformly random word of length n with
+probability ``B(n, r, c, e) = sum_{i <= (c - e)/2} C(n - e, i) 127^i / 128^(r - e)``
+for e erasures; the worst case over e is e = c, i.e. ``128^-4 = 3.7e-9`` per
+candidate, and every error the decoder may correct instead of an erasure
+divides that by about 128 / n. The receiver's whole schedule per detection
+(levels x candidate words x erasure counts x windows, all counted by
+:func:`false_accept_bound`) sums to 9.2e-8 wrong-valid segments per
+detection, under the 1e-6 target, before the structural
+checks (header digit ranges: 1/8; speakable parity; dest filter) that reject
+most of the remaining words. A segmented message additionally needs its
+CRC-16 (2^-16) over the reassembled message; an authenticated one its tag
+(2^-36 against forgery). ``tests/test_framing.py`` checks the formula against
+a Monte-Carlo run at a reduced check count, and ``benchmarks/false_accept.py``
+measures garbage windows through the TTS, Griffin-Lim and the real receiver.
 """
 from __future__ import annotations
 
-import itertools
-import threading
 from collections import OrderedDict
-from dataclasses import dataclass
-from typing import Sequence
+from dataclasses import dataclass, field
+from math import comb
+from typing import Callable, Iterable, Sequence
 
-from .config import FRAME
-from .vocab import EOS, SOS, SPACE, VOCAB_SIZE
+from . import rs
+from .vocab import BLANK, EOS, PAD, SOS, SPACE, UNK, VOCAB_SIZE
 
 DIGIT_BASE = 6          # digit d is token id DIGIT_BASE + d
 N_DIGITS = 64
+BROADCAST = 63
+MAX_ID = 62             # robot ids 0..62 may be addressed; 63 is broadcast
 MAX_SEGMENTS = 64
-MIN_PAYLOAD_ID = SPACE  # 4
-MAX_PAYLOAD_ID = VOCAB_SIZE - 1
-HEADER_LEN = 3          # MSGID, SEGIDX, SEGCOUNT
-CRC_LEN = 3
-OVERHEAD = 1 + HEADER_LEN + CRC_LEN + 1  # SOS ... EOS = 8 tokens per segment
-_FRAMING_IDS = frozenset({0, 1, SOS, EOS})
+SEQ_MOD = 16            # seq bits on the air (16 bits with authentication)
+AUTH_SEQ_MOD = 1 << 16
+LEVELS = (1, 2, 3)
+DEFAULT_LEVEL = 2
+CHECK_SYMBOLS = 4
+# SOS..EOS inclusive. The TTS/ASR window is 300 frames = 50 chips of 6 frames;
+# 48 was the longest v1 segment and is what the models have seen.
+MAX_SEGMENT_TOKENS = 48
+SINGLE_HEADER = 3
+SEG_HEADER = 6
+MSG_CRC_DIGITS = 3
+SEQ_EXT_DIGITS = 2
+TAG_DIGITS = 6          # 36 bits
+FLAG_SEGMENTED = 0x20
+FLAG_AUTH = 0x10
+
+FORBIDDEN = frozenset({BLANK, PAD, SOS, EOS, UNK})
+SPEAKABLE = tuple(i for i in range(VOCAB_SIZE) if i not in FORBIDDEN)
+PAYLOAD_IDS = frozenset(i for i in range(SPACE, VOCAB_SIZE) if i != UNK)
+_SPEAKABLE = bytes(0 if i in FORBIDDEN else 1 for i in range(VOCAB_SIZE))
+
+# Candidate words the receiver may try per detection (see Receiver): up to
+# EARLY_ATTEMPTS windows x levels on the greedy span (errors only), plus the
+# final schedule on FINAL_WINDOWS windows (the best and the longest): levels x
+# lengths (m, m - 1, m + 1) x the erasure counts of :func:`erasure_steps`.
+EARLY_ATTEMPTS = 8
+FINAL_WINDOWS = 2
+LENGTH_OFFSETS = (0, -1, 1)
+LENGTH_CANDIDATES = 3     # words per length m +- 1 (receiver._length_candidates)
 
 
-def crc16(data: bytes) -> int:
-    """CRC-16/CCITT-FALSE (check value: crc16(b"123456789") == 0x29B1)."""
-    crc = 0xFFFF
-    for byte in data:
-        crc ^= byte << 8
+class FrameError(ValueError):
+    """A message that cannot be framed (too long, bad ids, bad addresses)."""
+
+
+def correction_symbols(level: int, d: int) -> int:
+    """Symbols the decoder may spend on corrections for d data symbols."""
+    if level == 1:
+        return 2 + d // 10
+    if level == 2:
+        return 4 + d // 4
+    if level == 3:
+        return 6 + d
+    raise FrameError(f"FEC level must be one of {LEVELS}, got {level}")
+
+
+# First generator root per level: disjoint root ranges, so that a codeword of
+# one level is not also a codeword of another (RS codes with roots 1..r are
+# nested: every level-2 word would decode at level 1 with a longer payload).
+FIRST_ROOT = {1: 1, 2: 43, 3: 85}
+
+
+def parity_symbols(level: int, d: int) -> int:
+    return CHECK_SYMBOLS + correction_symbols(level, d)
+
+
+def codeword_length(level: int, d: int) -> int:
+    return d + parity_symbols(level, d)
+
+
+def _data_lengths(level: int) -> dict[int, int]:
+    """codeword length n -> data length d (each n has at most one d)."""
+    out = {}
+    d = 1
+    while codeword_length(level, d) + 2 <= MAX_SEGMENT_TOKENS:
+        out[codeword_length(level, d)] = d
+        d += 1
+    return out
+
+
+DATA_LENGTH = {lv: _data_lengths(lv) for lv in LEVELS}
+
+
+def erasure_steps(c: int) -> list[int]:
+    """Erasure counts tried, most first (generalised minimum distance
+    decoding): c, c - 1, then every second count down to 0. Counts of the
+    same parity as c use the whole radius; c - 1 catches a lone odd error."""
+    return list(dict.fromkeys([c, max(c - 1, 0), *range(c - 2, -1, -2), 0]))
+
+
+def max_payload(level: int, *, segmented: bool = False, last: bool = True,
+                auth: bool = False) -> int:
+    """Payload tokens that fit in one segment of this kind."""
+    d_max = max(DATA_LENGTH[level].values())
+    extra = (SEG_HEADER if segmented else SINGLE_HEADER)
+    if last and segmented:
+        extra += MSG_CRC_DIGITS
+    if last and auth:
+        extra += SEQ_EXT_DIGITS + TAG_DIGITS
+    return d_max - extra
+
+
+def ball_fraction(n: int, r: int, c: int, e: int) -> float:
+    """Probability that the radius-c decoder accepts a uniformly random word of
+    length n with e given erasures (r parity symbols)."""
+    if e > c:
+        return 0.0
+    vol = sum(comb(n - e, i) * 127**i for i in range((c - e) // 2 + 1))
+    return vol / 128 ** (r - e)
+
+
+def worst_candidate_bound() -> float:
+    """The largest per-candidate acceptance probability over every level,
+    length and erasure count the receiver uses (128^-CHECK_SYMBOLS)."""
+    worst = 0.0
+    for lv in LEVELS:
+        for n, d in DATA_LENGTH[lv].items():
+            r, c = parity_symbols(lv, d), correction_symbols(lv, d)
+            worst = max(worst, max(ball_fraction(n, r, c, e) for e in range(c + 1)))
+    return worst
+
+
+def false_accept_bound(levels: Sequence[int] = LEVELS) -> float:
+    """Design bound on wrong-valid segments per detection (union bound over
+    the receiver's whole candidate schedule, each (level, length) at its
+    worst codeword length)."""
+    total = 0.0
+    for lv in levels:
+        worst_early = worst_final = 0.0
+        for n, d in DATA_LENGTH[lv].items():
+            r, c = parity_symbols(lv, d), correction_symbols(lv, d)
+            worst_early = max(worst_early, ball_fraction(n, r, c, 0))
+            worst_final = max(worst_final, sum(ball_fraction(n, r, c, e) for e in erasure_steps(c)))
+        total += EARLY_ATTEMPTS * worst_early
+        words = 1 + (len(LENGTH_OFFSETS) - 1) * LENGTH_CANDIDATES
+        total += FINAL_WINDOWS * words * worst_final
+    return total
+
+
+# ----------------------------------------------------------------------------- CRC
+def _crc_table() -> list[int]:
+    tab = []
+    for b in range(256):
+        c = b << 8
         for _ in range(8):
-            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
-            crc &= 0xFFFF
-    return crc
+            c = ((c << 1) ^ 0x1021) if c & 0x8000 else (c << 1)
+        tab.append(c & 0xFFFF)
+    return tab
 
 
-# Table-driven version of the same CRC (parse_segment is on the receive path).
-_CRC_TABLE: list[int] = []
-for _b in range(256):
-    _c = _b << 8
-    for _ in range(8):
-        _c = ((_c << 1) ^ 0x1021) if _c & 0x8000 else (_c << 1)
-    _CRC_TABLE.append(_c & 0xFFFF)
-del _b, _c
+_CRC_TABLE = _crc_table()
 
 
-def _crc16_fast(data: Sequence[int]) -> int:
+def crc16(data: Iterable[int]) -> int:
+    """CRC-16/CCITT-FALSE (check value: crc16(b"123456789") == 0x29B1)."""
     crc = 0xFFFF
     tab = _CRC_TABLE
     for byte in data:
@@ -104,208 +243,342 @@ def digit(d: int) -> int:
 
 
 def _undigit(tok: int) -> int:
-    """Token id -> digit value, or -1 if the token is not a digit token."""
     d = tok - DIGIT_BASE
     return d if 0 <= d < N_DIGITS else -1
 
 
+def _to_digits(value: int, n: int) -> list[int]:
+    return [digit((value >> (6 * (n - 1 - i))) & 0x3F) for i in range(n)]
+
+
+def _from_digits(toks: Sequence[int]) -> int:
+    v = 0
+    for t in toks:
+        d = _undigit(t)
+        if d < 0:
+            return -1
+        v = (v << 6) | d
+    return v
+
+
+def message_crc(sender: int, dest: int, seq: int, count: int, ids: Sequence[int]) -> int:
+    return crc16([sender, dest, seq % SEQ_MOD, count - 1, *ids])
+
+
+# ----------------------------------------------------------------------------- segments
 @dataclass(frozen=True)
 class Segment:
-    msg_id: int
+    """One decoded segment (all checks that need only this segment passed)."""
+
+    sender: int
+    dest: int
+    seq: int                   # mod 16, or mod 65536 when authenticated
     index: int
     count: int
     payload: tuple[int, ...]
+    level: int = DEFAULT_LEVEL
+    authenticated: bool = False
+    msg_crc: int | None = None  # last segment of a segmented message
+    tag: int | None = None      # last segment of an authenticated message
+    corrected: int = 0          # symbols the FEC corrected (errors + erasures)
+
+    @property
+    def last(self) -> bool:
+        return self.index == self.count - 1
 
 
-# SEGCOUNT goes on the air rotated by half the digit range. Unrotated, every
-# single-segment frame would carry SEGIDX=0, SEGCOUNT-1=0 as the same token
-# twice in a row, and a repeated token is the one thing a CTC receiver of
-# 6-frame chips (1.5 encoder frames each) finds hard to keep apart.
-_COUNT_ROTATION = 32
+@dataclass(frozen=True)
+class Framed:
+    """The segments of one message and the sequence number they went out with."""
+
+    segments: list[list[int]]
+    seq: int                   # full counter value used (the caller stores seq + 1)
 
 
-def _segment_tokens(msg_id: int, index: int, count: int, payload: Sequence[int]) -> list[int]:
-    header = [msg_id, index, count - 1]
-    crc = _crc16_fast(header + list(payload))
-    crc_digits = [crc >> 12, (crc >> 6) & 0x3F, crc & 0x3F]
-    on_air = [msg_id, index, (count - 1 + _COUNT_ROTATION) % N_DIGITS]
-    return [SOS, *(digit(h) for h in on_air), *payload, *(digit(c) for c in crc_digits), EOS]
+TagFn = Callable[[int, int, int, Sequence[int]], int]
 
 
-def encode_message(ids: list[int], msg_id: int) -> list[list[int]]:
-    """Split a message into framed segments (one token list per segment).
+def _speakable(word: Sequence[int]) -> bool:
+    return all(_SPEAKABLE[t] for t in word)
 
-    Raises ValueError for an empty message, ids outside 4..127, a msg_id
-    outside 0..63, or a message that needs more than 64 segments.
+
+def _check_addr(name: str, v: int, hi: int) -> int:
+    v = int(v)
+    if not 0 <= v <= hi:
+        raise FrameError(f"{name} must be 0..{hi}, got {v}")
+    return v
+
+
+def _split(ids: list[int], level: int, auth: bool) -> list[list[int]]:
+    if len(ids) <= max_payload(level, auth=auth):
+        return [ids]
+    full = max_payload(level, segmented=True, last=False)
+    last = max_payload(level, segmented=True, last=True, auth=auth)
+    chunks = []
+    rest = ids
+    while len(rest) > last:       # every chunk but the last full; the last <= `last`
+        take = min(full, len(rest) - 1)
+        chunks.append(rest[:take])
+        rest = rest[take:]
+    return chunks + [rest]
+
+
+def frame_message(ids: Sequence[int], seq: int = 0, *, sender: int = 0, dest: int = BROADCAST,
+                  level: int = DEFAULT_LEVEL, tag_fn: TagFn | None = None,
+                  max_tries: int = 256) -> Framed:
+    """Frame a message. ``seq`` is the sender's next free counter value; the
+    frame uses the first value >= seq whose parity is speakable (salting) and
+    reports it. ``tag_fn(sender, dest, seq16, ids) -> 36-bit tag`` turns on
+    authentication (:func:`edge_runtime.auth.Key.tag`).
+
+    Raises FrameError for an empty message, ids outside the payload alphabet
+    (4, 6..127), addresses out of range, a bad level, or too many segments.
     """
     ids = [int(i) for i in ids]
     if not ids:
-        raise ValueError("empty message")
-    if not 0 <= int(msg_id) < N_DIGITS:
-        raise ValueError(f"msg_id must be 0..63, got {msg_id}")
-    bad = [i for i in ids if not MIN_PAYLOAD_ID <= i <= MAX_PAYLOAD_ID]
+        raise FrameError("empty message")
+    bad = sorted({i for i in ids if i not in PAYLOAD_IDS})
     if bad:
-        raise ValueError(f"payload ids must be {MIN_PAYLOAD_ID}..{MAX_PAYLOAD_ID}, got {sorted(set(bad))[:8]}")
-    n = FRAME.max_payload_tokens
-    chunks = [ids[i : i + n] for i in range(0, len(ids), n)]
+        raise FrameError(f"payload ids must be 4 or 6..127, got {bad[:8]}")
+    sender = _check_addr("sender id", sender, N_DIGITS - 1)
+    dest = _check_addr("destination", dest, BROADCAST)
+    correction_symbols(level, 1)  # validates the level
+    auth = tag_fn is not None
+    chunks = _split(ids, level, auth)
     if len(chunks) > MAX_SEGMENTS:
-        raise ValueError(f"message too long: {len(ids)} tokens needs {len(chunks)} segments (max {MAX_SEGMENTS})")
-    return [_segment_tokens(int(msg_id), k, len(chunks), c) for k, c in enumerate(chunks)]
+        limit = (MAX_SEGMENTS - 1) * max_payload(level, segmented=True, last=False) + \
+            max_payload(level, segmented=True, last=True, auth=auth)
+        raise FrameError(f"message too long: {len(ids)} tokens (at most {limit} at --fec {level})")
+    seq = int(seq)
+    for q in range(seq, seq + max_tries):
+        segs = _frame_all(chunks, ids, q, sender, dest, level, tag_fn)
+        if segs is not None:
+            return Framed(segs, q)
+    raise FrameError("could not salt the frame (no speakable parity)")  # p < 1e-40
 
 
-def _parse_span(body: Sequence[int]) -> Segment | None:
-    """body = tokens strictly between SOS and EOS (no framing ids inside)."""
-    n_payload = len(body) - HEADER_LEN - CRC_LEN
-    if not 1 <= n_payload <= FRAME.max_payload_tokens:
+def _frame_all(chunks, ids, q, sender, dest, level, tag_fn) -> list[list[int]] | None:
+    count = len(chunks)
+    auth = tag_fn is not None
+    flags = (FLAG_SEGMENTED if count > 1 else 0) | (FLAG_AUTH if auth else 0)
+    head = [digit(sender), digit(dest), digit(flags | (q % SEQ_MOD))]
+    extras: list[int] = []
+    if count > 1:
+        extras += _to_digits(message_crc(sender, dest, q, count, ids), MSG_CRC_DIGITS)
+    if auth:
+        q16 = q % AUTH_SEQ_MOD
+        extras += _to_digits(q16 >> 4, SEQ_EXT_DIGITS)
+        extras += _to_digits(tag_fn(sender, dest, q16, ids), TAG_DIGITS)
+    out = []
+    for k, chunk in enumerate(chunks):
+        tail = extras if k == count - 1 else []
+        if count == 1:
+            data = head + chunk + tail
+            word = rs.encode(data, parity_symbols(level, len(data)), FIRST_ROOT[level])
+            if not _speakable(word):
+                return None         # next seq
+        else:
+            for salt in range(N_DIGITS):
+                data = head + [digit(k), digit(count - 1), digit(salt)] + chunk + tail
+                word = rs.encode(data, parity_symbols(level, len(data)), FIRST_ROOT[level])
+                if _speakable(word):
+                    break
+            else:
+                return None
+        out.append([SOS, *word, EOS])
+    return out
+
+
+def encode_message(ids: Sequence[int], seq: int = 0, **kw) -> list[list[int]]:
+    """:func:`frame_message`, segments only."""
+    return frame_message(ids, seq, **kw).segments
+
+
+def _parse_data(data: Sequence[int], level: int, corrected: int) -> Segment | None:
+    if len(data) < SINGLE_HEADER + 1:
         return None
-    header = [_undigit(t) for t in body[:HEADER_LEN]]
-    crc_d = [_undigit(t) for t in body[-CRC_LEN:]]
-    if min(header) < 0 or min(crc_d) < 0 or crc_d[0] > 15:
+    sender, dest, fs = (_undigit(t) for t in data[:3])
+    if min(sender, dest, fs) < 0 or fs & 0xC0:
         return None
-    msg_id, index, count_m1 = header[0], header[1], (header[2] - _COUNT_ROTATION) % N_DIGITS
-    header = [msg_id, index, count_m1]
-    if index > count_m1:
-        return None
-    payload = tuple(body[HEADER_LEN:-CRC_LEN])
-    for t in payload:
-        if not MIN_PAYLOAD_ID <= t <= MAX_PAYLOAD_ID:
+    segmented, auth, seq = bool(fs & FLAG_SEGMENTED), bool(fs & FLAG_AUTH), fs % SEQ_MOD
+    if segmented:
+        if len(data) < SEG_HEADER + 1:
             return None
-    carried = (crc_d[0] << 12) | (crc_d[1] << 6) | crc_d[2]
-    if _crc16_fast(header + list(payload)) != carried:
+        index, count_m1, salt = (_undigit(t) for t in data[3:6])
+        if min(index, count_m1, salt) < 0 or index > count_m1 or count_m1 == 0:
+            return None
+        body, count = list(data[SEG_HEADER:]), count_m1 + 1
+    else:
+        index, count, body = 0, 1, list(data[SINGLE_HEADER:])
+    last = index == count - 1
+    msg_crc = tag = None
+    if last and auth:
+        if len(body) < SEQ_EXT_DIGITS + TAG_DIGITS + 1:
+            return None
+        hi = _from_digits(body[-(SEQ_EXT_DIGITS + TAG_DIGITS):-TAG_DIGITS])
+        tag = _from_digits(body[-TAG_DIGITS:])
+        if hi < 0 or tag < 0:
+            return None
+        seq = (hi << 4) | seq
+        body = body[: -(SEQ_EXT_DIGITS + TAG_DIGITS)]
+    if last and segmented:
+        if len(body) < MSG_CRC_DIGITS + 1:
+            return None
+        msg_crc = _from_digits(body[-MSG_CRC_DIGITS:])
+        if not 0 <= msg_crc <= 0xFFFF:
+            return None
+        body = body[:-MSG_CRC_DIGITS]
+    if not body or any(t not in PAYLOAD_IDS for t in body):
         return None
-    return Segment(msg_id=msg_id, index=index, count=count_m1 + 1, payload=payload)
+    return Segment(sender, dest, seq, index, count, tuple(body), level, auth, msg_crc, tag,
+                   corrected)
 
 
-def parse_segment(tokens: Sequence[int]) -> Segment | None:
-    """Find and validate a segment in a decoded token sequence.
+def decode_word(word: Sequence[int], level: int, erasures: Sequence[int] = ()) -> Segment | None:
+    """FEC-decode the symbols between SOS and EOS (one candidate) and parse
+    them. ``erasures``: positions whose symbols are unreliable. Never raises
+    for any sequence of ints."""
+    try:
+        w = [int(t) for t in word]
+    except (TypeError, ValueError, OverflowError):
+        return None
+    d = DATA_LENGTH.get(level, {}).get(len(w))
+    if d is None or any(not 0 <= t < VOCAB_SIZE for t in w):
+        return None
+    r, c = parity_symbols(level, d), correction_symbols(level, d)
+    if len(erasures) > c:
+        return None
+    res = rs.decode(w, r, erasures=list(erasures), max_radius=c, fcr=FIRST_ROOT[level])
+    if res is None:
+        return None
+    cw, n_err, n_era = res
+    if not _speakable(cw):
+        return None
+    return _parse_data(cw[:d], level, n_err + n_era)
 
-    Junk before SOS and after EOS is tolerated. Candidate spans are SOS...EOS
-    pairs with no other SOS/EOS between them (so a stray SOS in the junk in
-    front does not hide the real one); they are tried in order and the first
-    that passes every check is returned. Returns None if none does; never
-    raises for any sequence of ints (or int-like values).
-    """
+
+def parse_segment(tokens: Sequence[int], levels: Sequence[int] = LEVELS) -> Segment | None:
+    """Find and decode a segment in a decoded token sequence (errors only, no
+    erasures): the first SOS..EOS span, tried at every level. Junk before SOS
+    and after EOS is tolerated; never raises."""
     try:
         toks = [int(t) for t in tokens]
     except (TypeError, ValueError, OverflowError):
         return None
-    start = -1
-    for i, t in enumerate(toks):
-        if t == SOS:
-            start = i
-        elif t == EOS:
-            if start >= 0:
-                body = toks[start + 1 : i]
-                if not any(b in _FRAMING_IDS or b < 0 for b in body):
-                    seg = _parse_span(body)
-                    if seg is not None:
-                        return seg
-            start = -1
+    if SOS not in toks:
+        return None
+    i = toks.index(SOS)
+    j = next((k for k in range(i + 1, len(toks)) if toks[k] in (SOS, EOS)), None)
+    if j is None or toks[j] != EOS:
+        return None
+    body = toks[i + 1 : j]
+    for lv in levels:
+        seg = decode_word(body, lv)
+        if seg is not None:
+            return seg
     return None
 
 
-_counter = itertools.count()
-_counter_lock = threading.Lock()
-_last_id = [-1]
-
-
-def new_msg_id(ids: Sequence[int]) -> int:
-    """A message id 0..63 for a new message: (CRC-16 of the content + a
-    process-wide call counter) mod 64, bumped by one if it equals the id this
-    function returned last time. Deterministic for a given call sequence (not
-    random); consecutive calls never return the same id, so a receiver never
-    mixes the segments of two back-to-back messages. Retransmitting the same
-    encoded segments keeps their id, so the receiver's dedupe suppresses them.
-    """
-    data = bytes(int(i) & 0xFF for i in ids)
-    with _counter_lock:
-        mid = (crc16(data) + next(_counter)) % N_DIGITS
-        if mid == _last_id[0]:
-            mid = (mid + 1) % N_DIGITS
-        _last_id[0] = mid
-    return mid
-
-
+# ----------------------------------------------------------------------------- reassembly
 @dataclass
 class _Partial:
-    last_t: float  # when its latest segment arrived
-    segments: dict[int, tuple[int, ...]]
+    last_t: float
+    count: int
+    segments: dict[int, Segment] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Assembled:
+    """A complete message: its segments passed their checks and, for a
+    segmented message, the whole-message CRC."""
+
+    sender: int
+    dest: int
+    seq: int
+    ids: list[int]
+    segments: tuple[Segment, ...]
+
+    @property
+    def authenticated(self) -> bool:
+        return self.segments[-1].authenticated
+
+    @property
+    def tag(self) -> int | None:
+        return self.segments[-1].tag
 
 
 class Reassembler:
-    """Collects segments into messages.
+    """Collects segments into messages and drops duplicates.
 
-    ``add(seg, t)`` returns the full message ids once every segment of it has
-    arrived (immediately for one-segment messages), else None. Segments are
-    keyed by (msg_id, count). Behaviour:
-
-    * a segment already held is ignored; a *different* payload for an index
-      already held means the sender reused the msg_id: the partial restarts;
-    * a message delivered within ``dedupe_s`` seconds is not delivered again,
-      and late duplicates of its segments are swallowed instead of starting a
-      new partial;
-    * partial messages that got no new segment for ``timeout_s`` seconds
-      are dropped; at most ``max_partial`` partials and ``max_history``
-      delivered messages are remembered (oldest evicted first), so memory is
-      bounded (<= (max_partial + max_history) * 2560 ids).
-
+    ``add(seg, t)`` returns an :class:`Assembled` once every segment of a
+    message has arrived (at once for one-segment messages), else None.
+    Messages are keyed by (sender, seq): the same text sent twice is two
+    messages; the same transmission heard twice (a retransmission, an echo)
+    within ``dedupe_s`` is delivered once. Partials without progress for
+    ``timeout_s`` are dropped; at most ``max_partial`` partials and
+    ``max_history`` delivered keys are remembered, so memory is bounded.
     ``t`` is a caller-supplied monotonic time in seconds.
     """
 
     def __init__(self, dedupe_s: float = 10.0, timeout_s: float = 60.0,
-                 max_partial: int = 32, max_history: int = 64) -> None:
+                 max_partial: int = 32, max_history: int = 256) -> None:
         self.dedupe_s = float(dedupe_s)
         self.timeout_s = float(timeout_s)
         self.max_partial = int(max_partial)
         self.max_history = int(max_history)
         self._partials: OrderedDict[tuple[int, int], _Partial] = OrderedDict()
-        # (msg_id, count) -> (delivery time, per-index payloads)
-        self._history: OrderedDict[tuple[int, int], tuple[float, tuple[tuple[int, ...], ...]]] = OrderedDict()
+        self._history: OrderedDict[tuple[int, int], float] = OrderedDict()
 
     def __len__(self) -> int:
-        """Number of partial messages held."""
         return len(self._partials)
 
     def _expire(self, t: float) -> None:
-        for key in [k for k, p in self._partials.items() if t - p.last_t > self.timeout_s]:
-            del self._partials[key]
-        for key in [k for k, (td, _) in self._history.items() if t - td > self.dedupe_s]:
-            del self._history[key]
+        for k in [k for k, p in self._partials.items() if t - p.last_t > self.timeout_s]:
+            del self._partials[k]
+        for k in [k for k, td in self._history.items() if t - td > self.dedupe_s]:
+            del self._history[k]
 
-    def add(self, seg: Segment, t: float) -> list[int] | None:
+    def seen(self, sender: int, seq: int, t: float) -> bool:
+        """Whether (sender, seq) was delivered within dedupe_s of t."""
+        self._expire(float(t))
+        return (sender, seq) in self._history
+
+    def forget(self, sender: int, seq: int) -> None:
+        """Undo a delivery (the receiver refused the message, e.g. a bad tag)."""
+        self._history.pop((int(sender), int(seq) % SEQ_MOD), None)
+
+    def add(self, seg: Segment, t: float) -> Assembled | None:
         if not (0 <= seg.index < seg.count <= MAX_SEGMENTS) or not seg.payload:
             return None
         t = float(t)
         self._expire(t)
-        key = (seg.msg_id, seg.count)
-        hist = self._history.get(key)
-        if hist is not None and hist[1][seg.index] == seg.payload:
-            return None  # late duplicate of a message we just delivered
+        key = (seg.sender, seg.seq % SEQ_MOD)
+        if key in self._history:
+            return None
         part = self._partials.get(key)
-        if part is not None:
-            held = part.segments.get(seg.index)
-            if held == seg.payload:
-                return None
-            if held is not None:  # msg_id reused for another message
-                del self._partials[key]
-                part = None
+        if part is not None and (part.count != seg.count or
+                                 (seg.index in part.segments and
+                                  part.segments[seg.index].payload != seg.payload)):
+            del self._partials[key]   # a different message under a reused seq
+            part = None
         if part is None:
-            part = _Partial(last_t=t, segments={})
+            part = _Partial(last_t=t, count=seg.count)
             self._partials[key] = part
             while len(self._partials) > self.max_partial:
                 self._partials.popitem(last=False)
-        part.segments[seg.index] = seg.payload
-        # Stale means no progress for timeout_s: a 64-segment message takes
-        # over three minutes on the air, far longer than the timeout.
+        part.segments.setdefault(seg.index, seg)
         part.last_t = t
         if len(part.segments) < seg.count:
             return None
         del self._partials[key]
-        payloads = tuple(part.segments[i] for i in range(seg.count))
-        if hist is not None and hist[1] == payloads:
-            return None
-        self._history[key] = (t, payloads)
+        segs = tuple(part.segments[i] for i in range(seg.count))
+        ids = [i for s in segs for i in s.payload]
+        lastseg = segs[-1]
+        if seg.count > 1 and lastseg.msg_crc != message_crc(seg.sender, lastseg.dest,
+                                                             lastseg.seq, seg.count, ids):
+            return None               # segments of different messages
+        self._history[key] = t
         self._history.move_to_end(key)
         while len(self._history) > self.max_history:
             self._history.popitem(last=False)
-        return [i for p in payloads for i in p]
+        return Assembled(lastseg.sender, lastseg.dest, lastseg.seq, ids, segs)

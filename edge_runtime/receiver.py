@@ -5,8 +5,8 @@ Pipeline per segment transmission::
     PreambleScanner (chirp)  ->  window that starts at the first token
     -> undo clock drift (np.interp)  -> normalize_rms -> logmel
     -> ASR (ONNX) log-probs -> greedy CTC -> framing.parse_segment (CRC)
-    [-> on failure: CRC-aided list search, crc_search, of the best window and
-        of that window shifted by +-1/2 and +-1/4 hop]
+    [-> on failure: lengths m +- 1 (align.constrained_path) and erasures
+        of the least certain symbols, framing.decode_word]
     -> framing.Reassembler -> Message
 
 Streaming design (all lengths at 16 kHz):
@@ -44,11 +44,12 @@ import logging
 import math
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
-from typing import Any, Sequence
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from . import crc_search, framing, vocab
+from . import align, framing, vocab
+from .auth import Key, ReplayGuard
 from .config import AUDIO, FRAME
 from .mel import logmel, normalize_rms
 from .preamble import DEFAULT_BLOCK, DEFAULT_THRESHOLD, MIN_SPACING_S, PreambleScanner, chirp
@@ -59,11 +60,6 @@ __all__ = ["Message", "Receiver", "max_window_samples"]
 
 SR = AUDIO.sample_rate
 HOP = AUDIO.hop
-# Window shifts (samples) the failure recovery re-decodes (Receiver._recover):
-# the STFT grid falls differently on the chips.
-RECOVER_SHIFTS = (-HOP // 2, HOP // 2, -HOP // 4, HOP // 4)
-
-
 def max_window_samples() -> int:
     """Longest ASR window after a first token (receiver samples)."""
     model = FRAME.max_tts_frames * HOP
@@ -72,7 +68,8 @@ def max_window_samples() -> int:
 
 @dataclass
 class Message:
-    """One received message (or, with valid=False, a detection that failed its CRC)."""
+    """One received message (or, with valid=False, a detection that failed its
+    checks, or a message refused for the ``reason`` given)."""
 
     text: str
     tokens: list[int]          # payload ids (for invalid ones: a best-effort guess)
@@ -82,10 +79,17 @@ class Message:
     confidence: float          # mean max posterior over the emitted tokens, 0..1
     snr_db: float | None       # window power vs noise before the chirp; None if unmeasurable
     segments: int
-    msg_id: int | None
+    sender: int | None = None  # "from" in JSON
+    dest: int | None = None    # "to" in JSON; None = broadcast
+    seq: int | None = None
+    authenticated: bool = False
+    corrected: int = 0         # symbols the FEC corrected, all segments
+    reason: str | None = None  # why a message is not valid
 
     def to_dict(self) -> dict:
         d = asdict(self)
+        d["from"] = d.pop("sender")
+        d["to"] = d.pop("dest")
         d["tokens"] = [int(t) for t in self.tokens]
         d["start_s"] = round(float(self.start_s), 3)
         d["end_s"] = round(float(self.end_s), 3)
@@ -128,6 +132,7 @@ class _Pending:
     next_len: int              # next ladder length (samples after token_start)
     tried: set = field(default_factory=set)
     best: _Attempt | None = None
+    longest: _Attempt | None = None
 
 
 @dataclass
@@ -189,14 +194,63 @@ def _log_softmax(x: np.ndarray) -> np.ndarray:
 
 
 def _guess_payload(tokens: Sequence[int]) -> list[int]:
-    """Best-effort payload of a segment that failed its checks: after the first
-    SOS and the 3 header digits, before EOS and the 3 CRC digits."""
+    """Best-effort payload of a segment that failed its checks: the SOS..EOS
+    span without the header digits and the parity a default-level frame of
+    that length would carry."""
     toks = [int(t) for t in tokens]
-    if vocab.SOS in toks:
-        toks = toks[toks.index(vocab.SOS) + 1 + framing.HEADER_LEN :]
-        if vocab.EOS in toks:
-            toks = toks[: max(0, toks.index(vocab.EOS) - framing.CRC_LEN)]
-    return [t for t in toks if t >= vocab.SPACE and t != vocab.UNK]
+    if toks and toks[0] == vocab.SOS:
+        toks = toks[1:]
+    if toks and toks[-1] == vocab.EOS:
+        toks = toks[:-1]
+    d = framing.DATA_LENGTH[framing.DEFAULT_LEVEL].get(len(toks))
+    body = toks[framing.SINGLE_HEADER : d] if d else toks[framing.SINGLE_HEADER : -framing.CHECK_SYMBOLS]
+    return [t for t in body if t in framing.PAYLOAD_IDS]
+
+
+def _margins(lp: np.ndarray, frames: np.ndarray, labels: Sequence[int]) -> np.ndarray:
+    """Per token: log-prob of its label minus the best other non-blank label,
+    at the token's best frame (low = a likely error, erased first)."""
+    if len(labels) == 0:
+        return np.zeros(0, np.float32)
+    rows = lp[frames]
+    lab = np.asarray(labels, np.int64)
+    chosen = rows[np.arange(len(lab)), lab]
+    other = rows.copy()
+    other[:, vocab.BLANK] = -np.inf
+    other[np.arange(len(lab)), lab] = -np.inf
+    return (chosen - other.max(axis=1)).astype(np.float32)
+
+
+def _length_candidates(lp: np.ndarray, body: list[int], marg: np.ndarray, peak: np.ndarray,
+                       f0: int, f1: int, n: int) -> list[tuple[list[int], np.ndarray, bool]]:
+    """Words of length n = m +- 1 from a greedy body of m tokens, as (word,
+    margins, is_greedy). Chips are evenly spaced in time, so a lost token
+    leaves the widest gap between token peaks and an extra one sits in the
+    narrowest: the framing.LENGTH_CANDIDATES - 1 most likely places get an
+    erased filler (lost) or lose their less certain token (extra); the last
+    candidate is the length-constrained CTC path (align.constrained_path)."""
+    m = len(body)
+    out: list[tuple[list[int], np.ndarray, bool]] = []
+    k = framing.LENGTH_CANDIDATES - 1
+    if m >= 1 and n == m + 1:
+        edges = np.concatenate(([f0 - 1], peak, [f1]))
+        for g in np.argsort(-np.diff(edges), kind="stable")[:k]:
+            g = int(g)                           # the filler goes before body[g]
+            out.append((body[:g] + [framing.SPEAKABLE[0]] + body[g:],
+                        np.concatenate((marg[:g], [-np.inf], marg[g:])), False))
+    elif m >= 2 and n == m - 1:
+        for g in np.argsort(np.diff(peak), kind="stable")[:k]:
+            g = int(g)
+            drop = g if marg[g] <= marg[g + 1] else g + 1
+            out.append((body[:drop] + body[drop + 1:], np.delete(marg, drop), False))
+    al = align.constrained_path(lp[f0:f1], n, allowed=_SPEAKABLE_MASK) if f1 > f0 else None
+    if al is not None:
+        out.append((list(al.tokens), np.asarray(al.margin, np.float32), False))
+    return out
+
+
+_SPEAKABLE_MASK = np.zeros(vocab.VOCAB_SIZE, bool)
+_SPEAKABLE_MASK[list(framing.SPEAKABLE)] = True
 
 
 class Receiver:
@@ -217,7 +271,10 @@ class Receiver:
     def __init__(self, models_dir: str | None = None, bundle: Any = None, threads: int = 1,
                  sample_rate: int = AUDIO.sample_rate, *, threshold: float = DEFAULT_THRESHOLD,
                  early_step_s: float = 0.5, dedupe_s: float = 10.0,
-                 min_invalid_tokens: int = 4, recover: bool = True) -> None:
+                 min_invalid_tokens: int = 4, recover: bool = True,
+                 my_id: int | None = None, accept_from: Iterable[int] | None = None,
+                 key: Key | None = None, replay_state: str | None = None,
+                 levels: Sequence[int] = framing.LEVELS) -> None:
         if bundle is None:
             from .inference import ModelBundle  # lazy: onnxruntime import is slow on a Pi
 
@@ -239,6 +296,16 @@ class Receiver:
         self.tail_pad = int(round(0.08 * SR))                 # kept after the last loud hop
         self.max_sos = int(round(0.3 * SR))                   # SOS must be emitted this early
         self.recover = bool(recover)
+        # Link layer: which messages are ours, who we listen to, the shared key.
+        self.my_id = None if my_id is None else int(my_id)
+        self.accept_from = None if accept_from is None else frozenset(int(a) for a in accept_from)
+        self.key = key
+        self.replay = ReplayGuard(replay_state) if key is not None else None
+        lv = [int(x) for x in levels]
+        if not lv or any(x not in framing.LEVELS for x in lv):
+            raise ValueError(f"levels must be a non-empty subset of {framing.LEVELS}, got {levels}")
+        # the default level first: most traffic uses it
+        self.levels = tuple(sorted(dict.fromkeys(lv), key=lambda x: x != framing.DEFAULT_LEVEL))
         # ASR input cap (after undoing drift): the model window plus the tail
         self.max_model_samples = FRAME.max_tts_frames * HOP + int(round(FRAME.tail_s * SR))
         chirp_guard = len(chirp()) + int(round(FRAME.guard_s * SR))
@@ -247,7 +314,8 @@ class Receiver:
         self.capacity = self.window + self.latency + self.noise_len + chirp_guard + SR
         self.reassembler = framing.Reassembler(dedupe_s=dedupe_s)
         self.stats = dict(detections=0, decodes=0, segments=0, valid=0, invalid=0,
-                          recovered=0, overflows=0, skipped_samples=0, late=0)
+                          recovered=0, corrected=0, not_for_us=0, refused=0, overflows=0,
+                          skipped_samples=0, late=0)
         self._buf = np.zeros(0, np.float32)
         self._buf_start = 0            # absolute index of self._buf[0]
         self._end = 0                  # absolute index just past the last sample
@@ -430,7 +498,7 @@ class Receiver:
                 att = self._attempt(p, n_av)
                 if att.segment is not None:
                     return True, self._accept(p, att)
-            att = self._recover(p)
+            att = self._final(p)
             if att is not None:
                 return True, self._accept(p, att)
             return True, self._reject(p)
@@ -457,10 +525,14 @@ class Receiver:
 
     # -- decoding -----------------------------------------------------------
     def _attempt(self, p: _Pending, n: int) -> _Attempt:
+        if len(p.tried) >= framing.EARLY_ATTEMPTS:   # the false-accept budget counts these
+            return _Attempt([], [], None, p.token_start, n)
         p.tried.add(self._key(n))
         att = self._decode(p, n)
         if p.best is None or att.score > p.best.score:
             p.best = att
+        if p.longest is None or att.length >= p.longest.length:
+            p.longest = att
         return att
 
     def _decode(self, p: _Pending, n: int, shift: int = 0) -> _Attempt:
@@ -490,82 +562,106 @@ class Receiver:
         lp = _log_softmax(lp)   # a no-op for the bundle's log-probs; stand-ins may return logits
         return self._read(p, lp, lp.argmax(axis=1), n_real, n, shift)
 
+    def _final(self, p: _Pending) -> _Attempt | None:
+        """Last chance for a detection none of whose greedy decodes passed: the
+        full candidate schedule (``_decode_span(full=True)``) on the best
+        window so far and, when it differs, on the longest one. At most
+        2 x len(levels) x 3 lengths x 3 erasure patterns candidate words."""
+        if not self.recover:
+            return None
+        windows = [w for w in (p.best, p.longest) if w is not None and w.logp is not None]
+        if len(windows) == 2 and windows[0] is windows[1]:
+            windows = windows[:1]
+        for w in windows:
+            lp = w.logp
+            att = self._read(p, lp, lp.argmax(axis=1), w.n_real, w.length, w.shift, full=True)
+            if att.segment is not None:
+                self.stats["recovered"] += 1
+                log.debug("detection at %.2f s decoded by the full FEC schedule", p.chirp_start / SR)
+                return att
+        return None
+
     def _read(self, p: _Pending, lp: np.ndarray, best: np.ndarray, n_real: int, n: int,
-              shift: int) -> _Attempt:
-        """Greedy CTC collapse of the frame label path ``best`` and the
-        segment checks on the span that belongs to this transmission."""
+              shift: int, full: bool = False) -> _Attempt:
+        """Greedy CTC collapse of the frame label path ``best``, then the
+        frame's FEC decode on the span that belongs to this transmission.
+        ``full``: also the final schedule (lengths m +- 1 through the
+        length-constrained path, and erasures of the least certain symbols)."""
         start = p.token_start + shift
-        # A token is a run of equal non-blank frames; its posterior is the
-        # run's best frame.
         n_out = len(best)
         run_start = np.flatnonzero(np.concatenate(([True], best[1:] != best[:-1])))
         run_last = np.append(run_start[1:], n_out) - 1
         keep = best[run_start] != vocab.BLANK
-        run_post = np.exp(np.maximum.reduceat(lp[np.arange(n_out), best], run_start))
+        frame_lp = lp[np.arange(n_out), best]
+        run_post = np.exp(np.maximum.reduceat(frame_lp, run_start))
         tokens: list[int] = best[run_start][keep].tolist()
         post: list[float] = run_post[keep].tolist()
-        first: list[int] = run_start[keep].tolist()   # first and last frame of each emitted token
-        last: list[int] = run_last[keep].tolist()
+        first = run_start[keep]
+        last = run_last[keep]
+        # each token's most confident frame (for its erasure margin)
+        peak = np.array([a + int(np.argmax(frame_lp[a : b + 1])) for a, b in zip(first, last)],
+                        np.int64)
         frame_len = n_real / lp.shape[0]          # receiver samples per output frame
-        end = start + int(round(((last[-1] if last else -1) + 1) * frame_len))
+        end = start + int(round(((int(last[-1]) if len(last) else -1) + 1) * frame_len))
         extra = dict(logp=lp, n_real=n_real, shift=shift)
-        # The segment must start at this window's first token: only an SOS
-        # emitted in the first max_sos_s counts, and only its own SOS..EOS span
-        # is checked, so a later transmission that falls inside the window
+        # The segment starts at this window's first token: only an SOS emitted
+        # in the first max_sos counts, and the span ends at the first EOS (or
+        # the next SOS), so a later transmission that falls inside the window
         # (before its own chirp was reported) is never taken for this one.
         max_frame = self.max_sos * lp.shape[0] / max(n_real, 1)
-        span: tuple[int, int] | None = None     # for a failure: the first early SOS..EOS
-        for i, tok in enumerate(tokens):
-            if first[i] > max_frame:
-                break
-            if tok != vocab.SOS:
-                continue
-            j = next((k for k in range(i + 1, len(tokens)) if tokens[k] == vocab.EOS), None)
-            if j is None:
-                break
-            seg = framing.parse_segment(tokens[i : j + 1])
-            if seg is not None:
-                end = start + int(round((last[j] + 1) * frame_len))
-                return _Attempt(tokens[i : j + 1], post[i : j + 1], seg, end, n, **extra)
-            span = span or (i, j)
-        if span is not None:   # report what belongs to this transmission only
-            i, j = span
-            end = start + int(round((last[j] + 1) * frame_len))
-            return _Attempt(tokens[i : j + 1], post[i : j + 1], None, end, n, **extra)
-        return _Attempt(tokens, post, None, end, n, **extra)
+        i = next((k for k, t in enumerate(tokens) if t == vocab.SOS and first[k] <= max_frame), None)
+        if i is None:
+            if not full or not tokens or first[0] > max_frame:
+                return _Attempt(tokens, post, None, end, n, **extra)
+            b0, f0 = 0, 0                      # SOS lost: the span starts at the first token
+        else:
+            b0, f0 = i + 1, int(last[i]) + 1
+        j = next((k for k in range(b0, len(tokens)) if tokens[k] in (vocab.SOS, vocab.EOS)), None)
+        if j is None and not full:
+            return _Attempt(tokens, post, None, end, n, **extra)
+        b1 = len(tokens) if j is None else j
+        f1 = lp.shape[0] if j is None else int(first[j])
+        lo = i if i is not None else b0
+        hi = b1 + 1 if j is not None else b1
+        span_toks, span_post = tokens[lo:hi], post[lo:hi]
+        end = start + int(round((int(last[hi - 1]) + 1) * frame_len)) if hi > lo else end
+        body = tokens[b0:b1]
+        seg = self._decode_span(lp, body, peak[b0:b1], f0, f1, full)
+        return _Attempt(span_toks, span_post, seg, end, n, **extra)
 
-    def _recover(self, p: _Pending) -> _Attempt | None:
-        """Last chance for a detection none of whose decodes passed: CRC-aided
-        list decoding (crc_search) of the best window, then of that window
-        moved by RECOVER_SHIFTS (half and a quarter hop either way). Bounded:
-        at most len(RECOVER_SHIFTS) + 1 windows x crc_search.max_candidates()
-        candidate paths."""
-        base = p.best
-        if not self.recover or base is None or base.logp is None:
+    def _decode_span(self, lp: np.ndarray, body: list[int], peak: np.ndarray, f0: int, f1: int,
+                     full: bool) -> framing.Segment | None:
+        """Candidate words for one span, in order (all counted by
+        framing.false_accept_bound): the greedy body at every level; then, if
+        ``full``, for every level the greedy body and the words of length
+        m - 1 and m + 1 of :func:`_length_candidates`, each with c, c - 1,
+        c - 2, ... erasures of the least certain symbols
+        (framing.erasure_steps)."""
+        m = len(body)
+        for lv in self.levels:
+            seg = framing.decode_word(body, lv)
+            if seg is not None:
+                return seg
+        if not full or m == 0:
             return None
-        windows = [base]
-        for s in RECOVER_SHIFTS:
-            if p.token_start + s < self._buf_start:
-                continue
-            att = self._decode(p, base.length, s)
-            if att.segment is not None:
-                self.stats["recovered"] += 1
-                return att
-            if att.logp is not None:
-                windows.append(att)
-        for w in windows:
-            # Only windows whose greedy decode already framed a segment (an
-            # early SOS .. EOS span): a near miss, not noise that set off the
-            # detector. On 200 RT60-0.4 s windows every recovery had one.
-            if not (w.tokens and w.tokens[0] == vocab.SOS and w.tokens[-1] == vocab.EOS):
-                continue
-            for path in crc_search.flipped_paths(w.logp):
-                att = self._read(p, w.logp, path, w.n_real, w.length, w.shift)
-                if att.segment is not None:
-                    self.stats["recovered"] += 1
-                    log.debug("detection at %.2f s recovered by the CRC list search",
-                              p.chirp_start / SR)
-                    return att
+        marg = _margins(lp, peak, body)
+        words: dict[int, list[tuple[list[int], np.ndarray, bool]]] = {m: [(body, marg, True)]}
+        for lv in self.levels:
+            for n in (m + k for k in framing.LENGTH_OFFSETS):
+                d = framing.DATA_LENGTH[lv].get(n)
+                if d is None:
+                    continue
+                if n not in words:
+                    words[n] = _length_candidates(lp, body, marg, peak, f0, f1, n)
+                c = framing.correction_symbols(lv, d)
+                for word, wm, greedy in words[n]:
+                    order = np.argsort(wm, kind="stable")
+                    for e in framing.erasure_steps(c):
+                        if greedy and e == 0:
+                            continue                      # tried above
+                        seg = framing.decode_word(word, lv, order[:e].tolist())
+                        if seg is not None:
+                            return seg
         return None
 
     def _snr_db(self, p: _Pending, end: int) -> float | None:
@@ -582,7 +678,8 @@ class Receiver:
         seg = att.segment
         assert seg is not None
         self.stats["segments"] += 1
-        key = (seg.msg_id, seg.count)
+        self.stats["corrected"] += seg.corrected
+        key = (seg.sender, seg.seq % framing.SEQ_MOD)
         info = self._seg_info.pop(key, {})
         horizon = p.chirp_start - int(self.reassembler.timeout_s * SR)
         info = {i: s for i, s in info.items() if s.chirp_start >= horizon}
@@ -590,23 +687,57 @@ class Receiver:
         self._seg_info[key] = info
         while len(self._seg_info) > 64:
             self._seg_info.popitem(last=False)
-        ids = self.reassembler.add(seg, p.token_start / SR)
-        log.debug("segment %d/%d of msg %d at %.2f s (%d tokens, window %.2f s)", seg.index + 1,
-                  seg.count, seg.msg_id, p.chirp_start / SR, len(seg.payload), att.length / SR)
-        if ids is None:
+        log.debug("segment %d/%d from %d seq %d at %.2f s (%d tokens, %d corrected)",
+                  seg.index + 1, seg.count, seg.sender, seg.seq, p.chirp_start / SR,
+                  len(seg.payload), seg.corrected)
+        msg = self.reassembler.add(seg, p.token_start / SR)
+        if msg is None:
             return []
         self._seg_info.pop(key, None)
         parts = [info[i] for i in sorted(info) if i < seg.count]
         posts = [q for s in parts for q in s.posteriors]
         snrs = [s.snr_db for s in parts if s.snr_db is not None]
-        self.stats["valid"] += 1
-        return [Message(
-            text=vocab.decode(ids), tokens=list(ids), valid=True,
+        out = Message(
+            text=vocab.decode(msg.ids), tokens=list(msg.ids), valid=True,
             start_s=min(s.chirp_start for s in parts) / SR,
             end_s=max(s.end for s in parts) / SR,
             confidence=float(np.mean(posts)) if posts else 0.0,
             snr_db=float(np.mean(snrs)) if snrs else None,
-            segments=seg.count, msg_id=seg.msg_id)]
+            segments=seg.count, sender=msg.sender,
+            dest=None if msg.dest == framing.BROADCAST else msg.dest, seq=msg.seq,
+            authenticated=False, corrected=sum(s.corrected for s in msg.segments))
+        if self.my_id is not None and msg.dest not in (self.my_id, framing.BROADCAST):
+            self.stats["not_for_us"] += 1
+            log.debug("message from %d to %d ignored (we are %d)", msg.sender, msg.dest, self.my_id)
+            return []
+        if self.accept_from is not None and msg.sender not in self.accept_from:
+            self.stats["not_for_us"] += 1
+            log.debug("message from %d ignored (--accept-from)", msg.sender)
+            return []
+        reason = self._authenticate(msg, out)
+        if reason is not None:
+            self.reassembler.forget(msg.sender, msg.seq)  # a forgery must not mask the real one
+            self.stats["refused"] += 1
+            out.valid, out.reason = False, reason
+            log.info("message from %d seq %d refused: %s", msg.sender, msg.seq, reason)
+            return [out]
+        self.stats["valid"] += 1
+        return [out]
+
+    def _authenticate(self, msg: framing.Assembled, out: Message) -> str | None:
+        """None if the message may be delivered, else the reason it may not."""
+        if self.key is None:
+            return None        # an authenticated message is delivered unverified (authenticated: false)
+        if not msg.authenticated:
+            return "not authenticated"
+        assert msg.tag is not None and self.replay is not None
+        if not self.key.verify(msg.sender, msg.dest, msg.seq, msg.ids, msg.tag):
+            return "bad tag"
+        if not self.replay.check(msg.sender, msg.seq):
+            return "replay"
+        self.replay.accept(msg.sender, msg.seq)
+        out.authenticated = True
+        return None
 
     def _reject(self, p: _Pending) -> list[Message]:
         att = p.best
@@ -619,5 +750,4 @@ class Receiver:
         return [Message(text=vocab.decode(payload), tokens=payload, valid=False,
                         start_s=p.chirp_start / SR, end_s=max(att.end, p.token_start) / SR,
                         confidence=att.confidence, snr_db=self._snr_db(p, att.end),
-                        segments=1, msg_id=None)]
-
+                        segments=1, reason="checks failed")]

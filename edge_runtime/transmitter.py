@@ -1,6 +1,6 @@
 """Transmitter: text -> the waveform of a whole Artoo transmission.
 
-    text --vocab.encode--> ids --framing.encode_message--> segments
+    text --vocab.encode--> ids --framing.frame_message (FEC, seq, tag)--> segments
     segment tokens --TTS (ONNX)--> 40-bin log-mel --Griffin-Lim--> token audio
     token audio --peak 0.9--> preamble.assemble (lead, chirp, guard, tokens, tail)
 
@@ -18,6 +18,7 @@ from . import framing, vocab
 from .config import AUDIO
 from .griffinlim import vocode
 from .preamble import assemble
+from .seqstate import SeqStore
 
 log = logging.getLogger(__name__)
 
@@ -39,10 +40,21 @@ class Transmitter:
     :class:`edge_runtime.inference.ModelBundle`, or a stand-in in tests); when
     omitted the ONNX models are loaded from ``models_dir`` (or $ARTOO_MODELS,
     see :func:`edge_runtime.inference.resolve_models_dir`).
+
+    Link layer (:mod:`edge_runtime.framing`): ``sender`` is this robot's id
+    (0..63), ``fec`` the FEC level (1 light, 2 default, 3 strong), ``key`` an
+    optional :class:`edge_runtime.auth.Key` that signs every message, and
+    ``seq_store`` where the per-sender sequence number lives (default: the
+    state file of :mod:`edge_runtime.seqstate`, shared by every process).
     """
 
     def __init__(self, models_dir: str | None = None, bundle: Any = None,
-                 gl_iters: int = AUDIO.gl_iters, threads: int = 1) -> None:
+                 gl_iters: int = AUDIO.gl_iters, threads: int = 1, *, sender: int = 0,
+                 fec: int = framing.DEFAULT_LEVEL, key: Any = None,
+                 seq_store: SeqStore | None = None) -> None:
+        if not 0 <= int(sender) < framing.N_DIGITS:
+            raise framing.FrameError(f"sender id must be 0..63, got {sender}")
+        framing.correction_symbols(int(fec), 1)   # validates the level early
         if bundle is None:
             from .inference import ModelBundle  # lazy: onnxruntime import is slow on a Pi
 
@@ -50,6 +62,11 @@ class Transmitter:
         self.bundle = bundle
         self.gl_iters = int(gl_iters)
         self.sample_rate = AUDIO.sample_rate
+        self.sender = int(sender)
+        self.fec = int(fec)
+        self.key = key
+        self.seq_store = seq_store if seq_store is not None else SeqStore()
+        self.last_seq: int | None = None
 
     # -- building blocks ----------------------------------------------------
     def token_audio(self, seg_tokens: Sequence[int]) -> np.ndarray:
@@ -64,39 +81,60 @@ class Transmitter:
         return assemble(self.token_audio(seg_tokens))
 
     # -- whole messages -----------------------------------------------------
-    def segments(self, ids: Sequence[int], msg_id: int | None = None) -> list[list[int]]:
+    def segments(self, ids: Sequence[int], to: int | None = None,
+                 seq: int | None = None) -> list[list[int]]:
+        """Frame payload ids. ``seq`` given: frame with it (no state touched,
+        salted upward if needed); else take the next value from the store."""
         ids = [int(i) for i in ids]
         if not ids:
             raise ValueError("empty message")
-        if msg_id is None:
-            msg_id = framing.new_msg_id(ids)
-        return framing.encode_message(ids, msg_id)
+        dest = framing.BROADCAST if to is None else int(to)
+        if not 0 <= dest <= framing.BROADCAST:
+            raise framing.FrameError(f"destination must be 0..{framing.MAX_ID} (or broadcast), got {to}")
+        tag_fn = self.key.tag if self.key is not None else None
 
-    def synthesize_ids(self, ids: Sequence[int], gap_s: float = 0.3,
-                       msg_id: int | None = None) -> np.ndarray:
-        """Payload ids (4..127) -> all segments' audio, ``gap_s`` silence between them."""
+        def frame(q: int):
+            f = framing.frame_message(ids, q, sender=self.sender, dest=dest, level=self.fec,
+                                      tag_fn=tag_fn)
+            return f.seq, f
+
+        if seq is not None:
+            f = frame(int(seq))[1]
+        else:
+            f = self.seq_store.reserve(self.sender, frame)
+        self.last_seq = f.seq
+        return f.segments
+
+    def synthesize_ids(self, ids: Sequence[int], gap_s: float = 0.3, to: int | None = None,
+                       seq: int | None = None) -> np.ndarray:
+        """Payload ids (4, 6..127) -> all segments' audio, ``gap_s`` silence between them."""
         if gap_s < 0:
             raise ValueError(f"gap must be >= 0, got {gap_s}")
-        segs = self.segments(ids, msg_id)
+        segs = self.segments(ids, to=to, seq=seq)
+        return self.segments_audio(segs, gap_s)
+
+    def segments_audio(self, segs: Sequence[Sequence[int]], gap_s: float = 0.3) -> np.ndarray:
         gap = np.zeros(int(round(gap_s * self.sample_rate)), np.float32)
         parts: list[np.ndarray] = []
         for k, seg in enumerate(segs):
             if k:
                 parts.append(gap)
             parts.append(self.segment_audio(seg))
-        log.debug("message of %d tokens -> %d segment(s), %.2f s", len(ids), len(segs),
-                  sum(len(p) for p in parts) / self.sample_rate)
+        log.debug("%d segment(s), %.2f s", len(segs), sum(len(p) for p in parts) / self.sample_rate)
         return np.concatenate(parts).astype(np.float32)
 
-    def synthesize(self, text: str, gap_s: float = 0.3) -> np.ndarray:
-        """Text -> whole transmission (float32, 16 kHz).
+    def synthesize(self, text: str, gap_s: float = 0.3, to: int | None = None) -> np.ndarray:
+        """Text -> whole transmission (float32, 16 kHz); ``to``: destination
+        robot id (default broadcast). The sequence number used is
+        ``self.last_seq`` afterwards.
 
-        Raises ValueError("empty message") for text without tokens and
+        Raises ValueError("empty message") for text without tokens,
         :class:`edge_runtime.vocab.VocabError` (a ValueError) naming any
-        character outside the vocabulary.
+        character outside the vocabulary, and
+        :class:`edge_runtime.framing.FrameError` for a message that is too long.
         """
         ids = self.encode(text)
-        return self.synthesize_ids(ids, gap_s=gap_s)
+        return self.synthesize_ids(ids, gap_s=gap_s, to=to)
 
     @staticmethod
     def encode(text: str) -> list[int]:

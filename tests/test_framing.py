@@ -1,34 +1,39 @@
-"""Segment framing: layout, CRC, parsing, reassembly."""
+"""Frame v2: layout, FEC limits, identity, whole-message integrity, the
+false-accept arithmetic, reassembly."""
 from __future__ import annotations
 
 import random
 
+import numpy as np
 import pytest
 
-from edge_runtime import vocab
-from edge_runtime.config import FRAME
+from edge_runtime import framing, rs, vocab
+from edge_runtime.auth import Key
 from edge_runtime.framing import (
-    OVERHEAD,
+    BROADCAST,
+    DATA_LENGTH,
+    FrameError,
     Reassembler,
-    Segment,
+    correction_symbols,
     crc16,
+    decode_word,
     encode_message,
-    new_msg_id,
+    frame_message,
     parse_segment,
 )
 
 TEXT = ("robot two, please move 3.5 m forward, then stop and report: battery ok? "
         "the quick brown fox jumps over the lazy dog! (0123456789) ")
+PAYLOAD = sorted(framing.PAYLOAD_IDS)
 
 
 def text_of(n_chars: int) -> str:
     return (TEXT * (n_chars // len(TEXT) + 1))[:n_chars]
 
 
-def deliver_all(segs: list[list[int]], r: Reassembler | None = None, t: float = 0.0):
+def deliver_all(segs, r=None, t=0.0):
     r = r if r is not None else Reassembler()
-    out = [m for s in segs if (m := r.add(parse_segment(s), t)) is not None]
-    return out
+    return [m.ids for s in segs if (m := r.add(parse_segment(s), t)) is not None]
 
 
 def test_crc_check_value():
@@ -36,55 +41,196 @@ def test_crc_check_value():
     assert crc16(b"") == 0xFFFF
 
 
-@pytest.mark.parametrize("n_chars", [1, 40, 41, 1500])
-def test_round_trip(n_chars):
+@pytest.mark.parametrize("level", framing.LEVELS)
+@pytest.mark.parametrize("n_chars", [1, 10, 40, 41, 300])
+def test_round_trip(level, n_chars):
     ids = vocab.encode(text_of(n_chars))
-    assert ids
-    segs = encode_message(ids, msg_id=17)
-    n = FRAME.max_payload_tokens
-    assert len(segs) == -(-len(ids) // n)
-    for k, s in enumerate(segs):
+    f = frame_message(ids, 100, sender=5, dest=9, level=level)
+    assert f.seq >= 100
+    for s in f.segments:
         assert s[0] == vocab.SOS and s[-1] == vocab.EOS
-        assert len(s) == OVERHEAD + min(n, len(ids) - k * n)
-        assert all(0 <= t < vocab.VOCAB_SIZE for t in s)
+        assert len(s) <= framing.MAX_SEGMENT_TOKENS
+        assert all(t in framing.SPEAKABLE for t in s[1:-1])     # salting worked
         seg = parse_segment(s)
-        assert seg == Segment(17, k, len(segs), tuple(ids[k * n : (k + 1) * n]))
-    out = deliver_all(segs)
-    assert out == [ids]
-    assert vocab.decode(out[0]) == vocab.decode(ids)
+        assert seg is not None and seg.level == level and seg.corrected == 0
+        assert (seg.sender, seg.dest, seg.seq) == (5, 9, f.seq % framing.SEQ_MOD)
+    assert deliver_all(f.segments) == [ids]
 
 
-def test_segment_counts():
-    assert len(encode_message(vocab.encode("a" * 40), 0)) == 1
-    assert len(encode_message(vocab.encode("a" * 41), 0)) == 2
-    assert len(encode_message(vocab.encode(text_of(1500)), 0)) <= 38
-    assert len(encode_message([6] * (64 * 40), 63)) == 64
+def test_compact_single_segment():
+    """A 10-symbol message: SOS, 3 header digits, payload, parity, EOS."""
+    ids = vocab.encode("<STOP> go 42 xy")
+    assert len(ids) == 10
+    (s,) = encode_message(ids, 0)
+    d = 3 + 10
+    assert len(s) == 2 + d + framing.parity_symbols(framing.DEFAULT_LEVEL, d)
 
 
 def test_encode_errors():
-    with pytest.raises(ValueError):
+    with pytest.raises(FrameError):
         encode_message([], 0)
-    with pytest.raises(ValueError):
-        encode_message([6] * (64 * 40 + 1), 0)
-    for bad in ([0], [1], [2], [3], [128], [-1]):
-        with pytest.raises(ValueError):
+    for bad in ([0], [1], [2], [3], [5], [128], [-1]):
+        with pytest.raises(FrameError):
             encode_message([6] + bad, 0)
-    for mid in (-1, 64):
-        with pytest.raises(ValueError):
-            encode_message([6], mid)
+    with pytest.raises(FrameError):
+        encode_message([6], 0, sender=64)
+    with pytest.raises(FrameError):
+        encode_message([6], 0, dest=64)
+    with pytest.raises(FrameError):
+        encode_message([6], 0, level=4)
+    limit = 63 * framing.max_payload(2, segmented=True, last=False) + \
+        framing.max_payload(2, segmented=True, last=True)
+    assert len(encode_message([6] * limit, 0)) == 64
+    with pytest.raises(FrameError, match="too long"):
+        encode_message([6] * (limit + 1), 0)
 
 
-def test_every_single_substitution_rejected():
-    # a full segment, a short last segment and a 1-token message
-    segs = encode_message(vocab.encode(text_of(45)), 5) + encode_message([127], 63)
-    for s in segs:
-        for pos in range(len(s)):
-            for v in range(vocab.VOCAB_SIZE):
-                if v == s[pos]:
-                    continue
-                bad = list(s)
-                bad[pos] = v
-                assert parse_segment(bad) is None, (pos, v)
+@pytest.mark.parametrize("level", framing.LEVELS)
+def test_fec_corrects_up_to_design_and_refuses_beyond(level):
+    """Every pattern of t errors and e erasures with 2t + e <= c is corrected;
+    errors beyond the radius are never turned into a *different* payload
+    here (random patterns, fixed seed)."""
+    rnd = random.Random(level)
+    ids = [rnd.choice(PAYLOAD) for _ in range(framing.max_payload(level))]
+    (s,) = encode_message(ids, 3, level=level)
+    word = s[1:-1]
+    d = DATA_LENGTH[level][len(word)]
+    c = correction_symbols(level, d)
+    want = parse_segment(s)
+    for t in range(c // 2 + 1):
+        for e in sorted({0, c - 2 * t, max(0, c - 2 * t - 1)}):
+            for _ in range(5):
+                pos = rnd.sample(range(len(word)), t + e)
+                bad = list(word)
+                for p in pos[:t]:
+                    bad[p] = rnd.choice([v for v in framing.SPEAKABLE if v != word[p]])
+                for p in pos[t:]:
+                    bad[p] = rnd.choice(framing.SPEAKABLE)
+                seg = decode_word(bad, level, erasures=pos[t:])
+                assert seg is not None and seg.payload == want.payload, (t, e)
+                assert seg.corrected == sum(bad[p] != word[p] for p in pos[:t]) + e
+    # one error past the radius (no erasures): refused or, rarely, a
+    # miscorrection that the remaining checks catch; never the payload with
+    # corrected > c
+    refused = 0
+    for _ in range(200):
+        bad = list(word)
+        for p in rnd.sample(range(len(word)), c // 2 + 1):
+            bad[p] = rnd.choice([v for v in framing.SPEAKABLE if v != word[p]])
+        seg = decode_word(bad, level)
+        refused += seg is None
+        assert seg is None or seg.corrected <= c
+    assert refused >= 199
+    assert decode_word(word, level, erasures=list(range(c + 1))) is None   # more erasures than c
+
+
+def test_false_accept_formula_matches_monte_carlo(monkeypatch):
+    """The budget's per-candidate term, measured: with one check symbol
+    instead of four, erasing c symbols of a random word leaves 1 check, so
+    the RS decoder accepts with p = ball_fraction = 1/128; the frame's
+    structural checks may only lower that."""
+    monkeypatch.setattr(framing, "CHECK_SYMBOLS", 1)
+    monkeypatch.setattr(framing, "DATA_LENGTH", {lv: framing._data_lengths(lv) for lv in framing.LEVELS})
+    lv = 1
+    n, d = next((n, d) for n, d in framing.DATA_LENGTH[lv].items() if d == 12)
+    r, c = framing.parity_symbols(lv, d), framing.correction_symbols(lv, d)
+    theory = framing.ball_fraction(n, r, c, c)
+    assert theory == pytest.approx(1 / 128)
+    rng = np.random.default_rng(0)
+    trials, rs_hits, frame_hits = 20_000, 0, 0
+    for _ in range(trials):
+        w = rng.choice(framing.SPEAKABLE, n).tolist()
+        era = rng.choice(n, c, replace=False).tolist()
+        rs_hits += rs.decode(w, r, erasures=era, max_radius=c, fcr=framing.FIRST_ROOT[lv]) is not None
+        frame_hits += framing.decode_word(w, lv, era) is not None
+    assert 0.7 * theory <= rs_hits / trials <= 1.3 * theory, (rs_hits / trials, theory)
+    assert frame_hits <= rs_hits
+    # the shipped budget: the union over the receiver's schedule
+    monkeypatch.undo()
+    assert framing.worst_candidate_bound() == pytest.approx(128.0 ** -framing.CHECK_SYMBOLS)
+    assert framing.false_accept_bound() <= 1e-6
+
+
+def test_random_words_not_accepted_at_real_settings():
+    rng = np.random.default_rng(1)
+    for lv in framing.LEVELS:
+        for n in list(DATA_LENGTH[lv])[::5]:
+            for _ in range(200):
+                w = rng.choice(framing.SPEAKABLE, n).tolist()
+                assert decode_word(w, lv) is None
+                c = correction_symbols(lv, DATA_LENGTH[lv][n])
+                assert decode_word(w, lv, erasures=list(range(c))) is None
+
+
+def test_same_text_twice_is_two_messages():
+    """STOP, GO, STOP: three sequence numbers, three deliveries."""
+    r = Reassembler(dedupe_s=10.0)
+    got, q = [], 0
+    for text in ("<STOP>", "<GO>", "<STOP>"):
+        f = frame_message(vocab.encode(text), q, sender=1)
+        q = f.seq + 1
+        got += [vocab.decode(m.ids) for s in f.segments if (m := r.add(parse_segment(s), 0.5))]
+    assert got == ["<STOP>", "<GO>", "<STOP>"]
+
+
+def test_same_transmission_twice_is_one_message():
+    ids = vocab.encode(text_of(120))
+    segs = encode_message(ids, 8)
+    r = Reassembler(dedupe_s=10.0)
+    assert deliver_all(segs + segs[::-1] + segs, r, t=0.0) == [ids]
+    assert len(r) == 0
+    assert deliver_all(segs, r, t=5.0) == []
+    assert deliver_all(segs, r, t=10.5) == [ids]   # dedupe window over
+
+
+def test_segments_of_two_messages_never_splice():
+    """A's second segment then B's two segments, same sender and seq: the
+    whole-message CRC refuses every mix; B alone is delivered."""
+    a = encode_message(vocab.encode(text_of(45)), 11, sender=2)
+    b = encode_message(vocab.encode(text_of(46)[::-1]), 11, sender=2)
+    assert len(a) == len(b) == 2
+    r = Reassembler()
+    assert r.add(parse_segment(a[1]), 0.0) is None
+    assert r.add(parse_segment(b[0]), 0.1) is None          # A1 + B0 fails the message CRC
+    r2 = Reassembler()
+    out = [r2.add(parse_segment(s), 0.1) for s in (a[1], b[0], b[1])]
+    assert all(m is None or m.ids == vocab.encode(text_of(46)[::-1]) for m in out)
+    # exhaustive: every cross-combination is refused
+    for x in (a, b):
+        for y in (a, b):
+            if x is y:
+                continue
+            r3 = Reassembler()
+            assert r3.add(parse_segment(x[0]), 0) is None
+            assert r3.add(parse_segment(y[1]), 0) is None
+
+
+def test_out_of_order_reassembly():
+    ids = vocab.encode(text_of(300))
+    segs = encode_message(ids, 3)
+    order = segs[:]
+    random.Random(1).shuffle(order)
+    r = Reassembler()
+    outs = [r.add(parse_segment(s), 1.0) for s in order]
+    assert outs[:-1] == [None] * (len(segs) - 1)
+    assert outs[-1].ids == ids and len(r) == 0
+
+
+def test_authenticated_frame():
+    key, other = Key(b"k" * 16), Key(b"x" * 16)
+    ids = vocab.encode("<GOTO> bay 3")
+    f = frame_message(ids, 40_000, sender=1, dest=2, tag_fn=key.tag)
+    seg = parse_segment(f.segments[-1])
+    assert seg.authenticated and seg.seq == f.seq % 65536
+    assert key.verify(1, 2, seg.seq, list(seg.payload), seg.tag)
+    assert not other.verify(1, 2, seg.seq, list(seg.payload), seg.tag)
+    assert not key.verify(1, 3, seg.seq, list(seg.payload), seg.tag)     # dest is covered
+    long = frame_message(vocab.encode(text_of(90)), 7, tag_fn=key.tag)
+    m = [Reassembler().add(parse_segment(s), 0) for s in long.segments][-1]
+    assert m is None     # a fresh reassembler per segment: nothing completes
+    r = Reassembler()
+    m = [r.add(parse_segment(s), 0) for s in long.segments][-1]
+    assert m.authenticated and key.verify(0, BROADCAST, m.seq, m.ids, m.tag)
 
 
 def test_junk_tolerated():
@@ -92,81 +238,18 @@ def test_junk_tolerated():
     want = parse_segment(s)
     assert want is not None
     assert parse_segment([7, 30, 4] + s + [12, 3, 2]) == want
-    assert parse_segment([2, 7, 2, 30] + s) == want          # stray SOS in front
-    assert parse_segment([2, 7, 3] + s + [3]) == want          # stray SOS...EOS in front
     assert parse_segment(s[:-1]) is None                       # no EOS
-    assert parse_segment(s[1:]) is None                        # no SOS
-    assert parse_segment(s[:5] + [0] + s[5:]) is None          # blank inside
     assert parse_segment([]) is None
 
 
-def test_crc_top_bits_checked():
-    s = encode_message(vocab.encode("hi"), 1)[0]
-    bad = list(s)
-    bad[-4] += 16  # CRC_a digit value >= 16 (same low bits mod 16)
-    assert parse_segment(bad) is None
-
-
-def test_out_of_order_reassembly():
-    ids = vocab.encode(text_of(300))
-    segs = encode_message(ids, 3)
-    rnd = random.Random(1)
-    order = segs[:]
-    rnd.shuffle(order)
-    r = Reassembler()
-    outs = [r.add(parse_segment(s), 1.0) for s in order]
-    assert outs[:-1] == [None] * (len(segs) - 1)
-    assert outs[-1] == ids
-    assert len(r) == 0
-
-
-def test_duplicates_suppressed():
-    ids = vocab.encode(text_of(120))
-    segs = encode_message(ids, 8)
-    r = Reassembler(dedupe_s=10.0)
-    assert deliver_all(segs + segs[::-1] + segs, r, t=0.0) == [ids]
-    assert len(r) == 0                      # late duplicates left no partials behind
-    assert deliver_all(segs, r, t=5.0) == []
-    assert deliver_all(segs, r, t=10.5) == [ids]   # dedupe window over
-    one = encode_message(vocab.encode("<STOP>"), 2)[0]
-    r = Reassembler()
-    assert r.add(parse_segment(one), 0.0) == [vocab.TOKEN_TO_ID["<STOP>"]]
-    assert r.add(parse_segment(one), 1.0) is None
-
-
-def test_timeout_drops_stale_partials():
+def test_timeout_and_memory_bounded():
     segs = encode_message(vocab.encode(text_of(80)), 4)
-    assert len(segs) == 2
+    assert len(segs) >= 2
     r = Reassembler(timeout_s=60.0)
     assert r.add(parse_segment(segs[0]), 0.0) is None
-    assert r.add(parse_segment(segs[1]), 61.0) is None   # segment 0 expired
-    assert r.add(parse_segment(segs[0]), 62.0) is not None
-
-
-def test_memory_bounded():
+    assert r.add(parse_segment(segs[1]), 61.0) is None      # segment 0 expired
     r = Reassembler(max_partial=32, max_history=64)
-    for i in range(500):
-        segs = encode_message([6 + i % 100] * 41 + [7], i % 64)
-        r.add(parse_segment(segs[0]), i * 0.01)
-        assert len(r) <= 32
-        one = encode_message([6 + i % 100, 8 + i % 50], i % 64)[0]
-        r.add(parse_segment(one), i * 0.01)
-        assert len(r._history) <= 64
-
-
-def test_msg_id_reuse_restarts_partial():
-    a = encode_message(vocab.encode(text_of(60)), 11)
-    b = encode_message(vocab.encode(text_of(70)[::-1]), 11)
-    assert len(a) == len(b) == 2 and a[0] != b[0]
-    r = Reassembler()
-    assert r.add(parse_segment(a[0]), 0.0) is None
-    assert r.add(parse_segment(b[0]), 0.1) is None
-    out = r.add(parse_segment(b[1]), 0.2)
-    assert out == vocab.encode(text_of(70)[::-1])
-
-
-def test_new_msg_id():
-    ids = vocab.encode("status report")
-    got = [new_msg_id(ids) for _ in range(200)]
-    assert all(0 <= g < 64 for g in got)
-    assert all(x != y for x, y in zip(got, got[1:]))
+    for i in range(300):
+        r.add(parse_segment(encode_message([6 + i % 100] * 41, i, sender=i % 64)[0]), i * 0.01)
+        r.add(parse_segment(encode_message([6 + i % 100, 8], i, sender=(i + 7) % 64)[0]), i * 0.01)
+        assert len(r) <= 32 and len(r._history) <= 64
