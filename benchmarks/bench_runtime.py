@@ -77,14 +77,14 @@ def bench_tx(bundle, runs: int) -> dict:
 
     tx = Transmitter(bundle=bundle)
     ids = tx.encode(TEXT20)
-    seg = tx.segments(ids, msg_id=7)[0]
+    seg = tx.segments(ids, seq=7)[0]
     mel = bundle.tts_mel(seg)
     audio = vocode(mel, n_iter=tx.gl_iters)
     res = dict(text=TEXT20, tokens=len(ids), segment_tokens=len(seg), mel_frames=int(mel.shape[0]),
                gl_iters=tx.gl_iters,
                audio_s=len(tx.synthesize(TEXT20)) / SR)
     res["total"] = _stats(timed(lambda: tx.synthesize(TEXT20), runs))
-    res["tokenise"] = _stats(timed(lambda: tx.segments(tx.encode(TEXT20), msg_id=7), runs))
+    res["tokenise"] = _stats(timed(lambda: tx.segments(tx.encode(TEXT20), seq=7), runs))
     res["tts"] = _stats(timed(lambda: bundle.tts_mel(seg), runs))
     res["griffin_lim"] = _stats(timed(lambda: vocode(mel, n_iter=tx.gl_iters), runs))
     res["assemble"] = _stats(timed(lambda: assemble(audio / np.float32(np.abs(audio).max())), runs))

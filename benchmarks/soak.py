@@ -101,11 +101,10 @@ def run_soak(bundle: Any, minutes: float = 60.0, n_messages: int = 300, snr_db: 
     texts = S.test_messages(min(pool_size, n_messages), seed)
     t0 = time.perf_counter()
     pool = []
-    for k, text in enumerate(texts):
-        # fixed message ids (k < 64): the audio does not depend on what the
-        # process synthesised before (framing.new_msg_id counts calls)
-        wav = tx.synthesize_ids(tx.encode(text), msg_id=k % 64)
-        pool.append((text, wav, len(wav) - int(round(0.15 * SR))))
+    synth = S.Synth(tx)      # fixed sequence numbers: the audio does not depend on the state file
+    for text in texts:
+        wav, end = synth(text)
+        pool.append((text, wav, end))
     synth_s = time.perf_counter() - t0
     p_sig = float(np.mean([active_power(w) for _, w, _ in pool]))
     noise_gain = np.float32(np.sqrt(p_sig / 10 ** (snr_db / 10)))

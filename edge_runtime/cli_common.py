@@ -11,7 +11,7 @@ from .audio_io import AudioIOError
 from .vocab import VocabError
 
 __all__ = ["CliError", "ArgumentParser", "setup_logging", "load_bundle", "run_main", "one_line",
-           "add_common_args"]
+           "add_common_args", "robot_id", "load_key"]
 
 EXIT_USAGE = 2
 
@@ -103,3 +103,50 @@ def positive_float(name: str, lo: float | None = None, hi: float | None = None) 
             raise argparse.ArgumentTypeError(f"{name} must be in {rng}, got {s!r}")
         return v
     return conv
+
+
+def robot_id(name: str, hi: int = 62) -> Callable[[str], int]:
+    """argparse type for a robot id 0..hi (63 is broadcast on the air)."""
+    def conv(s: str) -> int:
+        try:
+            v = int(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a robot id 0..{hi}, got {s!r}") from None
+        if not 0 <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{name} must be a robot id 0..{hi}, got {s!r}")
+        return v
+    return conv
+
+
+def id_list(name: str) -> Callable[[str], frozenset[int]]:
+    """argparse type: comma-separated robot ids (``--accept-from 1,2,5``)."""
+    one = robot_id(name, 63)
+
+    def conv(s: str) -> frozenset[int]:
+        parts = [x for x in str(s).replace(" ", "").split(",") if x]
+        if not parts:
+            raise argparse.ArgumentTypeError(f"{name} needs at least one robot id")
+        return frozenset(one(x) for x in parts)
+    return conv
+
+
+def load_key(path: str | None) -> Any:
+    """--key FILE -> edge_runtime.auth.Key (None without --key); one-line errors."""
+    if path is None:
+        return None
+    from .auth import Key, KeyError_
+
+    try:
+        return Key.from_file(path)
+    except KeyError_ as e:
+        raise CliError(str(e)) from e
+
+
+def add_link_args(p: argparse.ArgumentParser) -> None:
+    """The link-layer options artoo-tx and artoo-rx share."""
+    p.add_argument("--id", type=robot_id("--id", 63), default=None, metavar="N",
+                   help="this robot's id, 0..63 (artoo-tx: the sender id, default 0; "
+                        "artoo-rx: ignore messages addressed to other robots)")
+    p.add_argument("--key", metavar="FILE", default=None,
+                   help="pre-shared key file (>= 16 bytes): artoo-tx signs every message, "
+                        "artoo-rx refuses unsigned, forged and replayed ones")

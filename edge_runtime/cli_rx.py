@@ -1,16 +1,21 @@
 """artoo-rx: listen for Artoo messages and print one line per message.
 
     artoo-rx                              default microphone, plain text lines
-    artoo-rx --device usb --json          JSON lines (text, tokens, valid, start_s,
-                                          end_s, confidence, snr_db, segments, msg_id)
+    artoo-rx --device usb --json          JSON lines (text, tokens, valid, start_s, end_s,
+                                          confidence, snr_db, segments, from, to, seq,
+                                          authenticated, corrected, reason)
+    artoo-rx --id 2 --accept-from 1,5     only messages to robot 2 (or broadcast) from 1 or 5
+    artoo-rx --key /etc/artoo/key         refuse unsigned, forged and replayed messages
     artoo-rx --input rec.wav              decode a recording (any rate/channels)
     artoo-rx --exec /usr/local/bin/robot-command
                                           run a command per valid message, the
                                           message JSON on its standard input
 
-Runs until Ctrl-C / SIGTERM (clean exit 0) or the end of --input. Messages
-that fail their CRC are hidden unless --show-invalid (plain lines are then
-prefixed "[INVALID] "). A lost input device is reopened with exponential
+Runs until Ctrl-C / SIGTERM (clean exit 0) or the end of --input. Detections
+that fail their checks, and messages refused by --key (reason "bad tag",
+"replay", "not authenticated"), are hidden unless --show-invalid (plain lines
+are then prefixed "[INVALID] "). The same transmission heard twice within
+10 s is delivered once; the same text sent twice is two messages. A lost input device is reopened with exponential
 backoff (0.5 s .. 10 s); input overflows are logged and counted, never fatal.
 Exit status 2: bad usage or input (missing/corrupt WAV, unknown device,
 missing models).
@@ -31,8 +36,8 @@ from typing import Any
 import numpy as np
 
 from . import audio_io
-from .cli_common import (ArgumentParser, add_common_args, load_bundle, one_line, run_main,
-                         setup_logging)
+from .cli_common import (ArgumentParser, add_common_args, add_link_args, id_list, load_bundle,
+                         load_key, one_line, run_main, setup_logging)
 from .config import AUDIO
 
 PROG = "artoo-rx"
@@ -74,6 +79,9 @@ def build_parser() -> ArgumentParser:
                    help="also print detections that failed their CRC (valid: false)")
     p.add_argument("--exec", metavar="CMD", dest="exec_cmd",
                    help="shell command run for every valid message, message JSON on stdin")
+    add_link_args(p)
+    p.add_argument("--accept-from", type=id_list("--accept-from"), default=None, metavar="IDS",
+                   help="only deliver messages from these sender ids (comma-separated)")
     p.add_argument("--input-gain", type=parse_gain, default=1.0, metavar="GAIN",
                    help="gain applied to the input: factor (1.0 = unchanged) or e.g. '6dB'")
     add_common_args(p)
@@ -93,11 +101,11 @@ class Output:
     def emit(self, msgs: list) -> None:
         for m in msgs:
             if m.valid:
-                log.info("message %s: %r (%.2f-%.2f s, confidence %.2f, SNR %s dB)",
-                         m.msg_id, m.text, m.start_s, m.end_s, m.confidence,
+                log.info("message from %s seq %s: %r (%.2f-%.2f s, confidence %.2f, SNR %s dB)",
+                         m.sender, m.seq, m.text, m.start_s, m.end_s, m.confidence,
                          "?" if m.snr_db is None else f"{m.snr_db:.1f}")
             else:
-                log.info("invalid detection at %.2f s: %r", m.start_s, m.text)
+                log.info("invalid at %.2f s (%s): %r", m.start_s, m.reason, m.text)
             if m.valid or self.show_invalid:
                 line = m.to_json() if self.as_json else (m.text if m.valid else f"[INVALID] {m.text}")
                 self._print(line)
@@ -125,7 +133,8 @@ class Output:
             log.warning("--exec: %d commands still running; skipping message %r",
                         len(self.hooks), m.text)
             return
-        env = dict(os.environ, ARTOO_TEXT=m.text, ARTOO_MSG_ID=str(m.msg_id))
+        env = dict(os.environ, ARTOO_TEXT=m.text, ARTOO_FROM=str(m.sender),
+                   ARTOO_TO="" if m.dest is None else str(m.dest), ARTOO_SEQ=str(m.seq))
         try:
             proc = subprocess.Popen(self.exec_cmd, shell=True, stdin=subprocess.PIPE, env=env)
         except OSError as e:
@@ -318,7 +327,14 @@ def _main(argv: list[str] | None) -> int:
         audio_io.find_device(a.device, kind="input")   # unknown device: exit 2
     from .receiver import Receiver
 
-    rx = Receiver(bundle=load_bundle(a.models, a.threads))
+    key = load_key(a.key)
+    replay = None
+    if key is not None:
+        from .seqstate import state_dir
+
+        replay = str(state_dir() / f"replay-{'any' if a.id is None else a.id}.json")
+    rx = Receiver(bundle=load_bundle(a.models, a.threads), my_id=a.id,
+                  accept_from=a.accept_from, key=key, replay_state=replay)
     out = Output(a.json, a.show_invalid, a.exec_cmd)
     with StopFlag() as stop:
         try:

@@ -4,6 +4,13 @@
     artoo-tx hello "<LEFT> 90"            two messages, --gap seconds apart
     echo "<STOP> go" | artoo-tx -         one message per line of standard input
     artoo-tx --out m.wav "<STOP> go"      write 16 kHz PCM16 instead of playing
+    artoo-tx --id 1 --to 2 "<GOTO> bay 3" from robot 1 to robot 2 (default: broadcast)
+    artoo-tx --fec 3 "<STOP>"             strongest error correction (slower on the air)
+
+Every message gets a new sequence number from a small state file per sender
+id ($ARTOO_STATE_DIR, else ~/.local/state/artoo), so sending the same text
+twice delivers it twice. FEC levels: 1 light (shortest), 2 default, 3 strong
+(about 2x the air time of the payload, for noise at -10 dB and long echoes).
 
 Text rule: `<CMD>` tokens (e.g. <STOP>, <LEFT>) are matched case-insensitively,
 letters are case-folded, accents are stripped (é -> e), whitespace runs become
@@ -22,8 +29,9 @@ from typing import Iterator
 import numpy as np
 
 from . import audio_io
-from .cli_common import (ArgumentParser, CliError, add_common_args, load_bundle, one_line,
-                         positive_float, run_main, setup_logging)
+from . import framing
+from .cli_common import (ArgumentParser, CliError, add_common_args, add_link_args, load_bundle,
+                         load_key, one_line, positive_float, robot_id, run_main, setup_logging)
 from .config import AUDIO
 from .vocab import VocabError
 
@@ -46,6 +54,11 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--volume", type=positive_float("--volume", 0.0, 1.0), default=1.0,
                    metavar="0..1", help="scale of the generated waveform, whose peaks are at 0.9 "
                                         "(default 1.0 = as generated)")
+    p.add_argument("--to", type=robot_id("--to"), default=None, metavar="N",
+                   help="destination robot id 0..62 (default: broadcast to all)")
+    p.add_argument("--fec", type=int, choices=framing.LEVELS, default=framing.DEFAULT_LEVEL,
+                   help=f"error-correction level: 1 light, 2 default, 3 strong (default {framing.DEFAULT_LEVEL})")
+    add_link_args(p)
     p.add_argument("--gl-iters", type=int, default=AUDIO.gl_iters, metavar="N",
                    help=f"Griffin-Lim iterations (default {AUDIO.gl_iters})")
     add_common_args(p)
@@ -56,11 +69,15 @@ RULE = ("allowed: letters a-z (case and accents are folded), digits, space, "
         "punctuation .,!?-:;'\"()/@#_+ and <CMD> tokens such as <STOP>")
 
 
-def _encode(text: str) -> list[int]:
+def _encode(text: str, fec: int = framing.DEFAULT_LEVEL) -> list[int]:
+    """Tokenise and check that the message can be framed (length) without
+    touching the sequence state."""
     from .transmitter import Transmitter
 
     try:
-        return Transmitter.encode(text)
+        ids = Transmitter.encode(text)
+        framing.frame_message(ids, 0, level=fec)
+        return ids
     except VocabError as e:
         raise CliError(f"{e} ({RULE})") from e
     except ValueError as e:
@@ -97,7 +114,7 @@ def _main(argv: list[str] | None) -> int:
     for i, t in enumerate(a.text):
         if t != "-":
             try:
-                _encode(t)
+                _encode(t, a.fec)
             except CliError as e:
                 where = f"message {i + 1}: " if len(a.text) > 1 else ""
                 raise CliError(f"{where}{one_line(e)}") from e
@@ -106,22 +123,24 @@ def _main(argv: list[str] | None) -> int:
         device = audio_io.find_device(a.device, kind="output")
     from .transmitter import Transmitter
 
-    tx = Transmitter(bundle=load_bundle(a.models, a.threads), gl_iters=a.gl_iters)
+    key = load_key(a.key)
+    tx = Transmitter(bundle=load_bundle(a.models, a.threads), gl_iters=a.gl_iters,
+                     sender=0 if a.id is None else a.id, fec=a.fec, key=key)
     sr = tx.sample_rate
     gap = np.zeros(int(round(a.gap * sr)), np.float32)
     parts: list[np.ndarray] = []
     sent = bad = 0
     for label, text in _messages(a.text):
         try:
-            ids = _encode(text)
+            ids = _encode(text, a.fec)
         except CliError as e:
             print(f"{PROG}: error: {label}: {one_line(e)}", file=sys.stderr)
             bad += 1
             continue
         t0 = time.monotonic()
-        wav = tx.synthesize_ids(ids) * np.float32(a.volume)
-        log.info("%s: %d tokens, %.2f s of audio (synthesised in %.2f s)", label, len(ids),
-                 len(wav) / sr, time.monotonic() - t0)
+        wav = tx.synthesize_ids(ids, to=a.to) * np.float32(a.volume)
+        log.info("%s: %d tokens, seq %d, %.2f s of audio (synthesised in %.2f s)", label, len(ids),
+                 tx.last_seq, len(wav) / sr, time.monotonic() - t0)
         if a.out is not None:
             if parts:
                 parts.append(gap)

@@ -50,7 +50,9 @@ class FrameConfig:
     lead_s: float = 0.1              # silence before the chirp (playback start-up)
     tail_s: float = 0.15             # silence after the tokens (PortAudio drops ~30 ms)
     max_tts_frames: int = 300        # TTS/ASR model window
-    max_payload_tokens: int = 40     # payload tokens per segment
+    # SOS..EOS of one segment, inclusive (edge_runtime/framing.py): the 50-chip
+    # model window less two chips of margin; the longest segment trained on.
+    max_segment_tokens: int = 48
     # How far (±) the detector searches in clock drift.
     max_drift: float = 0.02
 

@@ -76,6 +76,7 @@ from math import comb
 from typing import Callable, Iterable, Sequence
 
 from . import rs
+from .config import FRAME
 from .vocab import BLANK, EOS, PAD, SOS, SPACE, UNK, VOCAB_SIZE
 
 DIGIT_BASE = 6          # digit d is token id DIGIT_BASE + d
@@ -88,9 +89,7 @@ AUTH_SEQ_MOD = 1 << 16
 LEVELS = (1, 2, 3)
 DEFAULT_LEVEL = 2
 CHECK_SYMBOLS = 4
-# SOS..EOS inclusive. The TTS/ASR window is 300 frames = 50 chips of 6 frames;
-# 48 was the longest v1 segment and is what the models have seen.
-MAX_SEGMENT_TOKENS = 48
+MAX_SEGMENT_TOKENS = FRAME.max_segment_tokens
 SINGLE_HEADER = 3
 SEG_HEADER = 6
 MSG_CRC_DIGITS = 3
@@ -309,8 +308,8 @@ def _check_addr(name: str, v: int, hi: int) -> int:
     return v
 
 
-def _split(ids: list[int], level: int, auth: bool) -> list[list[int]]:
-    if len(ids) <= max_payload(level, auth=auth):
+def _split(ids: list[int], level: int, auth: bool, segmented: bool = False) -> list[list[int]]:
+    if not segmented and len(ids) <= max_payload(level, auth=auth):
         return [ids]
     full = max_payload(level, segmented=True, last=False)
     last = max_payload(level, segmented=True, last=True, auth=auth)
@@ -345,25 +344,36 @@ def frame_message(ids: Sequence[int], seq: int = 0, *, sender: int = 0, dest: in
     correction_symbols(level, 1)  # validates the level
     auth = tag_fn is not None
     chunks = _split(ids, level, auth)
-    if len(chunks) > MAX_SEGMENTS:
-        limit = (MAX_SEGMENTS - 1) * max_payload(level, segmented=True, last=False) + \
-            max_payload(level, segmented=True, last=True, auth=auth)
+    limit = (MAX_SEGMENTS - 1) * max_payload(level, segmented=True, last=False) + \
+        max_payload(level, segmented=True, last=True, auth=auth)
+    if len(ids) > limit:
         raise FrameError(f"message too long: {len(ids)} tokens (at most {limit} at --fec {level})")
     seq = int(seq)
-    for q in range(seq, seq + max_tries):
-        segs = _frame_all(chunks, ids, q, sender, dest, level, tag_fn)
-        if segs is not None:
-            return Framed(segs, q)
-    raise FrameError("could not salt the frame (no speakable parity)")  # p < 1e-40
+    if len(chunks) == 1:
+        # A single segment is salted by its sequence number, which has only
+        # SEQ_MOD values on the air (AUTH_SEQ_MOD with a tag). At --fec 3
+        # (r up to 28) all 16 can fail (p ~ 2e-3): then the message goes out
+        # in the segmented layout, whose SALT digit has 64 more tries.
+        for q in range(seq, seq + min(max_tries, SEQ_MOD)):
+            segs = _frame_all(chunks, ids, q, sender, dest, level, tag_fn)
+            if segs is not None:
+                return Framed(segs, q)
+        chunks = _split(ids, level, auth, segmented=True)
+    segs = _frame_all(chunks, ids, seq, sender, dest, level, tag_fn, segmented=True)
+    if segs is None:   # p ~ 0.67^64 per segment at --fec 3
+        raise FrameError("could not salt the frame (no speakable parity)")
+    return Framed(segs, seq)
 
 
-def _frame_all(chunks, ids, q, sender, dest, level, tag_fn) -> list[list[int]] | None:
+def _frame_all(chunks, ids, q, sender, dest, level, tag_fn,
+               segmented: bool = False) -> list[list[int]] | None:
     count = len(chunks)
+    segmented = segmented or count > 1
     auth = tag_fn is not None
-    flags = (FLAG_SEGMENTED if count > 1 else 0) | (FLAG_AUTH if auth else 0)
+    flags = (FLAG_SEGMENTED if segmented else 0) | (FLAG_AUTH if auth else 0)
     head = [digit(sender), digit(dest), digit(flags | (q % SEQ_MOD))]
     extras: list[int] = []
-    if count > 1:
+    if segmented:
         extras += _to_digits(message_crc(sender, dest, q, count, ids), MSG_CRC_DIGITS)
     if auth:
         q16 = q % AUTH_SEQ_MOD
@@ -372,7 +382,7 @@ def _frame_all(chunks, ids, q, sender, dest, level, tag_fn) -> list[list[int]] |
     out = []
     for k, chunk in enumerate(chunks):
         tail = extras if k == count - 1 else []
-        if count == 1:
+        if not segmented:
             data = head + chunk + tail
             word = rs.encode(data, parity_symbols(level, len(data)), FIRST_ROOT[level])
             if not _speakable(word):
@@ -405,7 +415,7 @@ def _parse_data(data: Sequence[int], level: int, corrected: int) -> Segment | No
         if len(data) < SEG_HEADER + 1:
             return None
         index, count_m1, salt = (_undigit(t) for t in data[3:6])
-        if min(index, count_m1, salt) < 0 or index > count_m1 or count_m1 == 0:
+        if min(index, count_m1, salt) < 0 or index > count_m1:
             return None
         body, count = list(data[SEG_HEADER:]), count_m1 + 1
     else:
@@ -574,8 +584,8 @@ class Reassembler:
         segs = tuple(part.segments[i] for i in range(seg.count))
         ids = [i for s in segs for i in s.payload]
         lastseg = segs[-1]
-        if seg.count > 1 and lastseg.msg_crc != message_crc(seg.sender, lastseg.dest,
-                                                             lastseg.seq, seg.count, ids):
+        if lastseg.msg_crc is not None and lastseg.msg_crc != message_crc(
+                seg.sender, lastseg.dest, lastseg.seq, seg.count, ids):
             return None               # segments of different messages
         self._history[key] = t
         self._history.move_to_end(key)

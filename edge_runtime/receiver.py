@@ -88,8 +88,9 @@ class Message:
 
     def to_dict(self) -> dict:
         d = asdict(self)
-        d["from"] = d.pop("sender")
-        d["to"] = d.pop("dest")
+        sender, dest = d.pop("sender"), d.pop("dest")
+        head = {k: d.pop(k) for k in ("text", "tokens", "valid")}
+        d = {**head, "from": sender, "to": dest, **d}
         d["tokens"] = [int(t) for t in self.tokens]
         d["start_s"] = round(float(self.start_s), 3)
         d["end_s"] = round(float(self.end_s), 3)

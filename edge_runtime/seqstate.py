@@ -38,9 +38,13 @@ class SeqStore:
     value q, call ``fn(q)`` which returns the value it actually used (>= q),
     store that + 1, and return fn's result."""
 
-    def __init__(self, directory: str | os.PathLike | None = None, persist: bool = True) -> None:
+    def __init__(self, directory: str | os.PathLike | None = None, persist: bool = True,
+                 start: int | None = None) -> None:
+        """``persist=False``: process memory only, every sender starting at
+        ``start`` (default random), e.g. for reproducible test audio."""
         self.dir = Path(directory) if directory else state_dir()
         self.persist = bool(persist)
+        self._start = start
         self._mem: dict[int, int] = {}
         self._lock = threading.Lock()
 
@@ -56,7 +60,8 @@ class SeqStore:
                     log.warning("sequence state in %s not writable (%s); using process memory",
                                 self.dir, e.strerror or e)
                     self.persist = False
-            q = self._mem.setdefault(int(sender), secrets.randbelow(1 << 16))
+            first = secrets.randbelow(1 << 16) if self._start is None else int(self._start)
+            q = self._mem.setdefault(int(sender), first)
             used, result = fn(q)
             self._mem[int(sender)] = used + 1
             return result

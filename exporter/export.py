@@ -350,12 +350,16 @@ def random_tokens(n: int, rng: np.random.Generator) -> list[int]:
     return [int(x) for x in rng.integers(vocab.SOS, vocab.VOCAB_SIZE, size=n)]
 
 
-def random_message(rng: np.random.Generator, max_payload: int = FRAME.max_payload_tokens) -> list[int]:
-    """A framed segment like the ones on air: SOS, 3 digits, payload, 3 digits, EOS."""
+def random_message(rng: np.random.Generator, max_payload: int = 40) -> list[int]:
+    """A framed segment like the ones on air (Frame v2, random identity,
+    sequence number and FEC level)."""
+    from edge_runtime import framing
+
     n = int(rng.integers(1, max_payload + 1))
-    payload = rng.choice(PAYLOAD_IDS, size=n).tolist()
-    d = rng.choice(DIGIT_IDS, size=6).tolist()
-    return [vocab.SOS, *d[:3], *payload, *d[3:], vocab.EOS]
+    payload = rng.choice(sorted(framing.PAYLOAD_IDS), size=n).tolist()
+    segs = framing.encode_message(payload, int(rng.integers(0, 1 << 16)), sender=int(rng.integers(0, 64)),
+                                  level=int(rng.choice(framing.LEVELS)))
+    return segs[int(rng.integers(0, len(segs)))]
 
 
 def random_messages(n: int, seed: int) -> list[list[int]]:

@@ -41,7 +41,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
-from edge_runtime import vocab
+from edge_runtime import framing, vocab
 from edge_runtime.config import AUDIO, FRAME
 from edge_runtime.mel import logmel, normalize_rms
 from edge_runtime.preamble import assemble, message_offset
@@ -60,11 +60,15 @@ DIGIT0 = vocab.FIRST_LETTER
 
 # ----------------------------------------------------------------------------- data
 def framed(payload: list[int], rng: np.random.Generator) -> list[int]:
-    """Wrap a payload like an over-the-air segment (SOS, 3 header digits,
-    payload, 3 CRC digits, EOS). Header and CRC digits are random here: the
-    networks learn to carry any digit, whatever framing.py puts there."""
-    d = [int(x) for x in rng.integers(DIGIT0, DIGIT0 + 64, size=6)]
-    return [vocab.SOS, *d[:3], *payload, *d[3:], vocab.EOS]
+    """One over-the-air segment of a payload (edge_runtime.framing, Frame v2):
+    random sender, destination, sequence number and FEC level; for a payload
+    longer than one segment, a random one of its segments. The networks learn
+    to carry whatever the frame puts there (header digits, speakable parity)."""
+    level = int(rng.choice(framing.LEVELS))
+    segs = framing.encode_message(payload, int(rng.integers(0, 1 << 16)),
+                                  sender=int(rng.integers(0, 64)), dest=int(rng.integers(0, 64)),
+                                  level=level)
+    return segs[int(rng.integers(0, len(segs)))]
 
 
 def receive_window(token_audio: np.ndarray, p: ch.ChannelParams, rng: np.random.Generator) -> np.ndarray:

@@ -162,9 +162,11 @@ def test_file_roundtrip_json(ps, tmp_path, capsys):
     got = json_lines(capsys.readouterr().out)
     assert [g["text"] for g in got] == ["<STOP> go", "hello, robot!"]
     for g in got:
-        assert g["valid"] is True and g["segments"] == 1 and isinstance(g["msg_id"], int)
-        assert set(g) == {"text", "tokens", "valid", "start_s", "end_s", "confidence",
-                          "snr_db", "segments", "msg_id"}
+        assert g["valid"] is True and g["segments"] == 1 and isinstance(g["seq"], int)
+        assert g["from"] == 0 and g["to"] is None and g["authenticated"] is False
+        assert set(g) == {"text", "tokens", "valid", "from", "to", "seq", "start_s", "end_s",
+                          "confidence", "snr_db", "segments", "authenticated", "corrected",
+                          "reason"}
         assert g["tokens"] == vocab.encode(g["text"])
     assert got[0]["start_s"] == pytest.approx(0.1, abs=0.01)
     assert got[0]["end_s"] < got[1]["start_s"]
@@ -205,7 +207,7 @@ def test_rx_show_invalid_and_exec(ps, tmp_path, capsys):
     good = tx.synthesize("<STOP> now")
     bad = tx.synthesize("wrong crc here").copy()
     a = preamble.message_offset() + 5 * 960
-    bad[a : a + 960] = bad[a + 960 : a + 1920]               # token 5 := token 6
+    bad[a : a + 12 * 960] = bad[a : a + 12 * 960][::-1].copy()   # 12 chips reversed: past the FEC
     f = tmp_path / "mix.wav"
     write_wav(f, np.concatenate([silence(0.2), bad, silence(0.5), good, silence(0.3)]))
     hook_out = tmp_path / "hook.jsonl"
@@ -221,7 +223,8 @@ def test_rx_show_invalid_and_exec(ps, tmp_path, capsys):
     assert cli_rx.main(["--input", str(f), "--show-invalid", "--json"]) == 0
     got = sorted(json_lines(capsys.readouterr().out), key=lambda g: g["start_s"])
     assert [g["valid"] for g in got] == [False, True]
-    assert got[0]["msg_id"] is None and got[0]["start_s"] == pytest.approx(0.3, abs=0.01)
+    assert got[0]["seq"] is None and got[0]["reason"] == "checks failed"
+    assert got[0]["start_s"] == pytest.approx(0.3, abs=0.01)
     deadline = time.monotonic() + 10                          # the hook runs detached
     while time.monotonic() < deadline:
         if hook_out.exists() and hook_out.read_text().count("\n") >= 2:

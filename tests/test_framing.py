@@ -253,3 +253,18 @@ def test_timeout_and_memory_bounded():
         r.add(parse_segment(encode_message([6 + i % 100] * 41, i, sender=i % 64)[0]), i * 0.01)
         r.add(parse_segment(encode_message([6 + i % 100, 8], i, sender=(i + 7) % 64)[0]), i * 0.01)
         assert len(r) <= 32 and len(r._history) <= 64
+
+
+def test_unsaltable_single_segment_falls_back_to_the_segmented_layout(monkeypatch):
+    """With one sequence value to try, most strong-level frames cannot be
+    salted by the seq: they go out segmented (count 1) with a SALT digit."""
+    monkeypatch.setattr(framing, "SEQ_MOD", 1)
+    rnd = random.Random(3)
+    fallbacks = 0
+    for _ in range(30):
+        ids = [rnd.choice(PAYLOAD) for _ in range(12)]
+        f = frame_message(ids, 9, level=3)
+        fallbacks += parse_segment(f.segments[-1]).msg_crc is not None   # segmented layout
+        r = Reassembler()
+        assert [r.add(parse_segment(s), 0) for s in f.segments][-1].ids == ids
+    assert fallbacks >= 10

@@ -97,7 +97,7 @@ LONG2 = "forty one tokens or more make two segments"   # 42 tokens
 # ----------------------------------------------------------------------------- transmitter
 def test_transmitter_shapes(tx):
     ids = vocab.encode("<STOP> go")
-    segs = tx.segments(ids, msg_id=5)
+    segs = tx.segments(ids, seq=5)
     assert len(segs) == 1 and segs[0][0] == vocab.SOS and segs[0][-1] == vocab.EOS
     seg = tx.segment_audio(segs[0])
     n_tok = len(segs[0]) * AUDIO.chip_samples
@@ -115,11 +115,10 @@ def test_transmitter_shapes(tx):
 
 def test_transmitter_segments_and_gap(tx):
     ids = vocab.encode(LONG)
-    assert len(ids) > FRAME.max_payload_tokens
-    n_seg = len(tx.segments(ids, msg_id=9))
-    assert n_seg == -(-len(ids) // FRAME.max_payload_tokens) >= 2
-    a = tx.synthesize_ids(ids, gap_s=0.3, msg_id=9)
-    b = tx.synthesize_ids(ids, gap_s=0.8, msg_id=9)
+    n_seg = len(tx.segments(ids, seq=9))
+    assert n_seg == len(framing.encode_message(ids, 9)) >= 2
+    a = tx.synthesize_ids(ids, gap_s=0.3, seq=9)
+    b = tx.synthesize_ids(ids, gap_s=0.8, seq=9)
     assert len(b) - len(a) == (n_seg - 1) * int(0.5 * SR)
     assert len(preamble.find_preambles(np.concatenate([a, silence(2.0)]))) == n_seg
 
@@ -153,17 +152,18 @@ def test_roundtrip_short(tx, bundle):
     assert len(msgs) == 1
     m = msgs[0]
     assert m.valid and m.text == "<STOP> go" and m.tokens == vocab.encode("<STOP> go")
-    assert m.segments == 1 and isinstance(m.msg_id, int) and 0 <= m.msg_id < 64
+    assert m.segments == 1 and isinstance(m.seq, int) and 0 <= m.seq < framing.SEQ_MOD
+    assert m.sender == 0 and m.dest is None and m.corrected >= 0
     chirp_at = 0.4 + FRAME.lead_s
     assert m.start_s == pytest.approx(chirp_at, abs=0.01)
-    n_tok = len(vocab.encode("<STOP> go")) + framing.OVERHEAD
+    n_tok = len(framing.encode_message(vocab.encode("<STOP> go"), 0)[0])
     tok_end = chirp_at + (preamble.message_offset() / SR - FRAME.lead_s) + n_tok * 0.06
     assert m.end_s == pytest.approx(tok_end, abs=0.07)
     assert 0.5 < m.confidence <= 1.0
     assert m.snr_db is None                       # digital silence before the chirp
     d = m.to_dict()
-    assert set(d) == {"text", "tokens", "valid", "start_s", "end_s", "confidence", "snr_db",
-                      "segments", "msg_id"}
+    assert set(d) == {"text", "tokens", "valid", "from", "to", "seq", "start_s", "end_s",
+                      "confidence", "snr_db", "segments", "authenticated", "corrected", "reason"}
     assert rx.stats["valid"] == 1 and rx.stats["detections"] == 1 and rx.stats["invalid"] == 0
 
 
@@ -256,15 +256,22 @@ def test_corrupt_audio_is_never_valid(tx, bundle):
     text = "corrupt me please"
     good = tx.synthesize(text)
     off = preamble.message_offset()
-    bad = good.copy()
-    # replace one payload chip (token 6) by another token's chip: a substitution
-    a = off + 6 * AUDIO.chip_samples
     other = synth.synthesize([vocab.TOKEN_TO_ID["z"]]) * 0.9
-    bad[a : a + AUDIO.chip_samples] = other
+    # one payload chip (token 6) replaced by another token's: the FEC corrects it
+    one = good.copy()
+    a = off + 6 * AUDIO.chip_samples
+    one[a : a + AUDIO.chip_samples] = other
+    msgs = feed_all(Receiver(bundle=bundle), np.concatenate([silence(0.3), one, silence(0.3)]))
+    assert [(m.valid, m.text) for m in msgs] == [(True, text)] and msgs[0].corrected >= 1
+    # ten chips replaced: past what the default level corrects, never valid
+    bad = good.copy()
+    for k in range(4, 14):
+        a = off + k * AUDIO.chip_samples
+        bad[a : a + AUDIO.chip_samples] = other
     rx = Receiver(bundle=bundle)
     msgs = feed_all(rx, np.concatenate([silence(0.3), bad, silence(0.3)]))
     assert not valid(msgs)
-    assert len(msgs) == 1 and msgs[0].valid is False and msgs[0].msg_id is None
+    assert len(msgs) == 1 and msgs[0].valid is False and msgs[0].seq is None
     assert "z" in msgs[0].text and msgs[0].segments == 1
     assert rx.stats["invalid"] == 1 and rx.stats["valid"] == 0
 
@@ -281,24 +288,26 @@ def test_corrupt_segment_then_good_one(tx, bundle):
     """The corrupt detection's long window also covers the next transmission
     (whose chirp is reported later): that one must not be taken for it."""
     bad = tx.synthesize("wrong crc here").copy()
-    a = preamble.message_offset() + 5 * AUDIO.chip_samples
-    bad[a : a + AUDIO.chip_samples] = bad[a + AUDIO.chip_samples : a + 2 * AUDIO.chip_samples]
+    a = preamble.message_offset() + 2 * AUDIO.chip_samples
+    bad[a : a + 12 * AUDIO.chip_samples] = bad[a : a + 12 * AUDIO.chip_samples][::-1].copy()
     good = tx.synthesize("<STOP> now")
     wav = np.concatenate([silence(0.2), bad, silence(0.5), good, silence(0.3)])
     rx = Receiver(bundle=bundle)
     msgs = sorted(feed_all(rx, wav), key=lambda m: m.start_s)
-    assert [(m.valid, m.text) for m in msgs] == [(False, "woong crc here"), (True, "<STOP> now")]
+    assert [m.valid for m in msgs] == [False, True] and msgs[1].text == "<STOP> now"
     second_chirp = (0.2 + len(bad) / SR + 0.5 + FRAME.lead_s)
     assert msgs[0].end_s < second_chirp - 0.5 and msgs[1].start_s == pytest.approx(second_chirp, abs=0.01)
     assert rx.stats["segments"] == 1
 
 
 class _ConstantASR(PSBundle):
-    """Always 'hears' a well-framed segment whose CRC is wrong."""
+    """Always 'hears' a well-framed segment whose parity is garbage (more
+    wrong symbols than any level corrects)."""
 
     def asr_logits(self, mel):
         toks = framing.encode_message(vocab.encode("fake"), 3)[0]
-        toks[-2] = framing.digit((toks[-2] - framing.DIGIT_BASE + 1) % 64)  # break the CRC
+        n_data = 3 + 4
+        toks[1 + n_data : -1] = [framing.SPEAKABLE[(7 * i) % 100] for i in range(len(toks) - 2 - n_data)]
         out = np.full((2 * len(toks), vocab.VOCAB_SIZE), -30.0, np.float32)
         out[:, vocab.BLANK] = 0.0
         for j, t in enumerate(toks):

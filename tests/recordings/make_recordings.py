@@ -315,7 +315,9 @@ def main(argv: list[str] | None = None) -> int:
     entries = {e["file"]: e for e in old.get("files", [])}
     only = set(a.only.split(",")) if a.only else None
     meta = S.realdata_manifest()
-    tx = Transmitter(bundle=bundle)
+    from edge_runtime.seqstate import SeqStore
+
+    tx = Transmitter(bundle=bundle, seq_store=SeqStore(persist=False, start=0))  # reproducible audio
     ok_all = True
     if not a.check_only:
         need_loop = any(s.loopback and (only is None or s.name in only) for s in SPECS)
