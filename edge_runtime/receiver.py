@@ -134,6 +134,10 @@ class _Pending:
     tried: set = field(default_factory=set)
     best: _Attempt | None = None
     longest: _Attempt | None = None
+    attempts: list = field(default_factory=list)   # every window decoded (<= EARLY_ATTEMPTS)
+    # (word, level, erasures) -> decode_word result: windows of one detection
+    # often read the same tokens, and a word is never worth decoding twice
+    memo: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -530,6 +534,7 @@ class Receiver:
             return _Attempt([], [], None, p.token_start, n)
         p.tried.add(self._key(n))
         att = self._decode(p, n)
+        p.attempts.append(att)
         if p.best is None or att.score > p.best.score:
             p.best = att
         if p.longest is None or att.length >= p.longest.length:
@@ -565,15 +570,32 @@ class Receiver:
 
     def _final(self, p: _Pending) -> _Attempt | None:
         """Last chance for a detection none of whose greedy decodes passed: the
-        full candidate schedule (``_decode_span(full=True)``) on the best
-        window so far and, when it differs, on the longest one. At most
-        2 x len(levels) x 3 lengths x 3 erasure patterns candidate words."""
+        full candidate schedule (``_decode_span(full=True)``) on a window
+        fitted to the most confident SOS..EOS span (ending tail_pad after its
+        EOS), then on the windows with the most confident closed spans, then
+        the best and the longest (at most framing.FINAL_WINDOWS in all)."""
         if not self.recover:
             return None
-        windows = [w for w in (p.best, p.longest) if w is not None and w.logp is not None]
-        if len(windows) == 2 and windows[0] is windows[1]:
-            windows = windows[:1]
-        for w in windows:
+        # Windows whose span is closed by an EOS, most confident first (the
+        # posterior *sum* of p.best favours long windows full of noise tokens).
+        # A window cut inside the tokens ends in an EOS the ASR adds at the
+        # edge: only spans with audio after their EOS count as complete.
+        closed = sorted((w for w in p.attempts if w.logp is not None and w.tokens
+                         and w.tokens[0] == vocab.SOS and w.tokens[-1] == vocab.EOS
+                         and p.token_start + w.shift + w.length - w.end >= self.tail_pad),
+                        key=lambda w: -w.confidence)
+        windows: list[_Attempt] = []
+        if closed:
+            # the window the ASR was trained on ends just after the tokens:
+            # one tail_pad after the EOS of the most confident span
+            n_fit = min(closed[0].end + self.tail_pad, p.limit) - p.token_start
+            if n_fit >= self.min_len and self._key(n_fit) not in {self._key(w.length) for w in closed}:
+                windows.append(self._decode(p, n_fit))
+        windows += closed
+        for w in (p.best, p.longest):
+            if w is not None and w.logp is not None and all(w is not v for v in windows):
+                windows.append(w)
+        for w in windows[: framing.FINAL_WINDOWS]:
             lp = w.logp
             att = self._read(p, lp, lp.argmax(axis=1), w.n_real, w.length, w.shift, full=True)
             if att.segment is not None:
@@ -627,20 +649,28 @@ class Receiver:
         span_toks, span_post = tokens[lo:hi], post[lo:hi]
         end = start + int(round((int(last[hi - 1]) + 1) * frame_len)) if hi > lo else end
         body = tokens[b0:b1]
-        seg = self._decode_span(lp, body, peak[b0:b1], f0, f1, full)
+        seg = self._decode_span(lp, body, peak[b0:b1], f0, f1, full, p.memo)
         return _Attempt(span_toks, span_post, seg, end, n, **extra)
 
     def _decode_span(self, lp: np.ndarray, body: list[int], peak: np.ndarray, f0: int, f1: int,
-                     full: bool) -> framing.Segment | None:
+                     full: bool, memo: dict | None = None) -> framing.Segment | None:
         """Candidate words for one span, in order (all counted by
         framing.false_accept_bound): the greedy body at every level; then, if
         ``full``, for every level the greedy body and the words of length
         m - 1 and m + 1 of :func:`_length_candidates`, each with c, c - 1,
         c - 2, ... erasures of the least certain symbols
         (framing.erasure_steps)."""
+        memo = {} if memo is None else memo
+
+        def decode(word: list[int], lv: int, era: tuple[int, ...] = ()) -> framing.Segment | None:
+            key = (tuple(word), lv, era)
+            if key not in memo:
+                memo[key] = framing.decode_word(word, lv, era)
+            return memo[key]
+
         m = len(body)
         for lv in self.levels:
-            seg = framing.decode_word(body, lv)
+            seg = decode(body, lv)
             if seg is not None:
                 return seg
         if not full or m == 0:
@@ -660,7 +690,7 @@ class Receiver:
                     for e in framing.erasure_steps(c):
                         if greedy and e == 0:
                             continue                      # tried above
-                        seg = framing.decode_word(word, lv, order[:e].tolist())
+                        seg = decode(word, lv, tuple(sorted(order[:e].tolist())))
                         if seg is not None:
                             return seg
         return None

@@ -75,12 +75,26 @@ def _poly_eval(p: Sequence[int], x: int) -> int:
 
 
 def _poly_mul(p: Sequence[int], q: Sequence[int]) -> list[int]:
-    out = [0] * (len(p) + len(q) - 1)
-    for i, a in enumerate(p):
-        if a:
-            for j, b in enumerate(q):
-                out[i + j] ^= _mul(a, b)
-    return out
+    if len(p) < 3 or len(q) < 3:     # the erasure locator's (1 + X x) factors
+        out = [0] * (len(p) + len(q) - 1)
+        for i, a in enumerate(p):
+            if a:
+                la = _LOG[a]
+                for j, b in enumerate(q):
+                    if b:
+                        out[i + j] ^= _EXP[la + _LOG[b]]
+        return out
+    # Larger products (Forney syndromes, Omega): the outer product in the log
+    # domain, then XOR-accumulated one shifted row at a time.
+    pa, qa = np.asarray(p, np.int64), np.asarray(q, np.int64)
+    m = EXP[LOG[pa][:, None] + LOG[qa][None, :]]
+    m[pa == 0, :] = 0
+    m[:, qa == 0] = 0
+    out = np.zeros(len(p) + len(q) - 1, np.int64)
+    nq = len(q)
+    for i in range(len(p)):
+        out[i : i + nq] ^= m[i]
+    return out.tolist()
 
 
 def _check_nparity(nparity: int) -> int:

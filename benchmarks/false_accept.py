@@ -1,0 +1,166 @@
+"""Wrong-valid rate of the real Receiver on garbage: transmissions whose checks
+are broken, and noise that sets off the chirp detector.
+
+    python benchmarks/false_accept.py [--n 20000] [--noise-min 10] [--json out.json]
+
+Every garbage transmission is a real chirp + TTS + Griffin-Lim segment (the
+shipped models, the deployment path) whose token string is not a codeword
+within the FEC's reach, in three kinds (a third each):
+
+* ``parity``: a real Frame v2 segment with every parity symbol replaced by a
+  random speakable token (a "random segment with broken checks");
+* ``beyond``: a real segment with c/2 + 1 .. c/2 + 3 random substitutions
+  (just past the errors-only radius: the case where a bounded-distance decoder
+  is most tempted to miscorrect; erasures may still bring back the original
+  segment, which is counted apart as "decoded back", not as wrong);
+* ``random``: SOS, a uniformly random speakable string of a valid codeword
+  length, EOS.
+
+They are laid out in streams (0.4-1.0 s gaps), mixed with white+pink+brown
+noise at a random 5..30 dB, and fed to the Receiver in 0.1 s chunks, so every
+detection runs the receiver's whole candidate schedule (early windows, lengths
+m +- 1, erasures). Any valid message is a wrong-valid. Then ``--noise-min``
+minutes of real noise alone (the 12 recordings, looped) count noise-triggered
+detections and valid messages.
+
+The design bound (edge_runtime.framing.false_accept_bound) is printed beside
+the measurement. Audio per garbage kind is synthesised once per distinct
+string; ``--n`` counts detections fed to the receiver.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from benchmarks import streams as S  # noqa: E402
+from edge_runtime import framing, vocab  # noqa: E402
+from edge_runtime.config import AUDIO  # noqa: E402
+
+SR = AUDIO.sample_rate
+KINDS = ("parity", "beyond", "random")
+
+
+def garbage_tokens(kind: str, rng: np.random.Generator) -> tuple[list[int], list[int] | None]:
+    """One garbage segment (SOS..EOS) of the given kind, and the payload of
+    the real segment it was made from (None for ``random``)."""
+    spk = np.asarray(framing.SPEAKABLE)
+    level = int(rng.choice(framing.LEVELS))
+    if kind == "random":
+        n = int(rng.choice(sorted(framing.DATA_LENGTH[level])))
+        return [vocab.SOS, *rng.choice(spk, n).tolist(), vocab.EOS], None
+    k = int(rng.integers(1, framing.max_payload(level) + 1))
+    payload = rng.choice(sorted(framing.PAYLOAD_IDS), k).tolist()
+    seg = framing.encode_message(payload, int(rng.integers(0, 1 << 16)), sender=int(rng.integers(0, 64)),
+                                 level=level)[0]
+    word = seg[1:-1]
+    d = framing.DATA_LENGTH[level][len(word)]
+    c = framing.correction_symbols(level, d)
+    if kind == "parity":
+        word[d:] = rng.choice(spk, len(word) - d).tolist()
+    else:
+        n_bad = min(len(word), c // 2 + 1 + int(rng.integers(0, 3)))
+        for p in rng.choice(len(word), n_bad, replace=False):
+            word[p] = int(rng.choice(spk[spk != word[p]]))
+    return [vocab.SOS, *word, vocab.EOS], payload
+
+
+def run_garbage(bundle, n: int, seed: int, per_stream: int = 40, log=None) -> dict:
+    from exporter import channel as ch
+    from edge_runtime import Receiver, Transmitter
+
+    tx = Transmitter(bundle=bundle)
+    rng = np.random.default_rng([seed, 404])
+    res = dict(n=0, valid=0, recovered=0, detections=0, invalid=0, decodes=0,
+               by_kind={k: 0 for k in KINDS}, wrong=[])
+    t0 = time.perf_counter()
+    while res["n"] < n:
+        m = min(per_stream, n - res["n"])
+        parts, kinds, originals = [np.zeros(int(0.5 * SR), np.float32)], [], set()
+        for _ in range(m):
+            kind = KINDS[int(rng.integers(0, len(KINDS)))]
+            kinds.append(kind)
+            toks, payload = garbage_tokens(kind, rng)
+            if payload is not None:
+                originals.add(vocab.decode(payload))
+            parts.append(tx.segment_audio(toks))
+            parts.append(np.zeros(int(rng.uniform(0.4, 1.0) * SR), np.float32))
+        x = np.concatenate(parts)
+        x = ch.add_noise(x, float(rng.uniform(5, 30)), "mixed", rng)
+        rx = Receiver(bundle=bundle)
+        got = S.receive(rx, x)
+        for r in got:
+            if r.valid and r.text in originals:
+                res["recovered"] += 1     # decoded back to the segment it was made from: not wrong
+            elif r.valid:
+                res["valid"] += 1
+                res["wrong"].append(r.text)
+        for k in ("detections", "invalid", "decodes"):
+            res[k] += rx.stats[k]
+        for k in kinds:
+            res["by_kind"][k] += 1
+        res["n"] += m
+        if log:
+            el = time.perf_counter() - t0
+            log(f"\r[false_accept] {res['n']}/{n} garbage transmissions, {res['valid']} valid, "
+                f"{res['detections']} detections, {el:.0f} s (~{el / res['n'] * (n - res['n']) / 60:.0f} min left)")
+    res["wall_s"] = time.perf_counter() - t0
+    return res
+
+
+def run_noise(bundle, minutes: float, seed: int) -> dict:
+    from edge_runtime import Receiver
+
+    rng = np.random.default_rng([seed, 405])
+    loop = S.NoiseLoop(rng)
+    rx = Receiver(bundle=bundle)
+    valid = 0
+    step = int(0.1 * SR)
+    total = int(minutes * 60 * SR)
+    for i in range(0, total, step):
+        x = loop.read(min(step, total - i)) * np.float32(0.1)
+        valid += sum(m.valid for m in rx.feed(x))
+    valid += sum(m.valid for m in rx.flush())
+    return dict(minutes=minutes, valid=valid, detections=rx.stats["detections"],
+                invalid=rx.stats["invalid"])
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="false_accept", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--n", type=int, default=20_000, help="garbage transmissions (default 20000)")
+    ap.add_argument("--noise-min", type=float, default=10.0, help="minutes of real noise alone (0: skip)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--models", default=None)
+    ap.add_argument("--json", metavar="FILE")
+    a = ap.parse_args(argv)
+    bundle = S.load_bundle(a.models)
+    log = lambda s: print(s, end="", file=sys.stderr, flush=True)  # noqa: E731
+    g = run_garbage(bundle, a.n, a.seed, log=log)
+    print(file=sys.stderr)
+    noise = run_noise(bundle, a.noise_min, a.seed) if a.noise_min > 0 else None
+    bound = framing.false_accept_bound()
+    print(f"garbage transmissions: {g['n']} ({', '.join(f'{k} {v}' for k, v in g['by_kind'].items())}), "
+          f"detections {g['detections']}, decodes {g['decodes']}, {g['wall_s']:.0f} s")
+    print(f"  decoded back to the real segment they were made from (not wrong): {g['recovered']}")
+    print(f"  wrong valid: {g['valid']} of {g['detections']} detections "
+          f"(design bound {bound:.1e} per detection -> {bound * g['detections']:.1e} expected)")
+    if noise:
+        print(f"real noise alone: {noise['minutes']:g} min, detections {noise['detections']}, "
+              f"invalid {noise['invalid']}, valid {noise['valid']}")
+    if g["wrong"]:
+        print("wrong valid texts: " + "; ".join(repr(t) for t in g["wrong"][:20]))
+    if a.json:
+        Path(a.json).write_text(json.dumps(dict(garbage=g, noise=noise, bound=bound), indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
