@@ -47,8 +47,10 @@ STABLE_AFTER_S = 60.0  # a run this long resets the backoff
 # Config key -> (flag candidates, tool). The first candidate that appears in
 # the CLI's source is used; see _supported().
 VALUE_FLAGS = {
-    "rx": {"input_gain": ("--gain", "--input-gain")},
-    "tx": {"volume": ("--volume",)},
+    "rx": {"input_gain": ("--gain", "--input-gain"), "id": ("--id",), "key": ("--key",),
+           "accept_from": ("--accept-from",)},
+    "tx": {"volume": ("--volume",), "id": ("--id",), "key": ("--key",), "fec": ("--fec",),
+           "to": ("--to",)},
 }
 MODEL_FLAGS = ("--models", "--model-dir", "--models-dir")
 
@@ -134,6 +136,8 @@ def build_argv(tool: str, cfg: dict, prefix: str) -> list[str]:
             log(f"artoo-{tool} has no {'/'.join(candidates)} option; "
                 f"ignoring {key} = {value!r}")
             continue
+        if isinstance(value, list):       # accept_from = [1, 5]
+            value = ",".join(str(v) for v in value)
         argv += [flag, str(value)]
 
     if tool == "rx":
@@ -238,6 +242,8 @@ def main(args: list[str] | None = None) -> int:
     argv = build_argv(ns.tool, cfg, ns.prefix)
     env = dict(os.environ)
     env.setdefault("PYTHONUNBUFFERED", "1")
+    # per-sender sequence numbers and the replay table live in StateDirectory=
+    env.setdefault("ARTOO_STATE_DIR", str(_state_dir()))
     env.setdefault("ARTOO_MODELS", str(setting(cfg, ns.tool, "models_dir",
                                                os.path.join(ns.prefix, "models"))))
     if ns.print_argv:
