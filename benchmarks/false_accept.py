@@ -116,6 +116,29 @@ def run_garbage(bundle, n: int, seed: int, per_stream: int = 40, log=None) -> di
     return res
 
 
+def run_words(n: int, seed: int) -> dict:
+    """Token level, no audio: ``n`` uniformly random speakable words of every
+    codeword length, each decoded at every level with the worst erasure count
+    (c, where the per-candidate bound is 128^-4); how many pass."""
+    rng = np.random.default_rng([seed, 406])
+    spk = np.asarray(framing.SPEAKABLE)
+    lengths = sorted({n for lv in framing.LEVELS for n in framing.DATA_LENGTH[lv]})
+    accepted = tried = 0
+    for i in range(n):
+        m = lengths[i % len(lengths)]
+        w = rng.choice(spk, m).tolist()
+        for lv in framing.LEVELS:
+            d = framing.DATA_LENGTH[lv].get(m)
+            if d is None:
+                continue
+            c = framing.correction_symbols(lv, d)
+            era = sorted(rng.choice(m, c, replace=False).tolist())
+            tried += 1
+            accepted += framing.decode_word(w, lv, era) is not None
+    return dict(words=n, candidates=tried, accepted=accepted,
+                bound=tried * framing.worst_candidate_bound())
+
+
 def run_noise(bundle, minutes: float, seed: int) -> dict:
     from edge_runtime import Receiver
 
@@ -137,29 +160,40 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="false_accept", description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=20_000, help="garbage transmissions (default 20000)")
     ap.add_argument("--noise-min", type=float, default=10.0, help="minutes of real noise alone (0: skip)")
+    ap.add_argument("--words", type=int, default=200_000,
+                    help="random token words decoded without audio (default 200000; 0: skip)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--models", default=None)
     ap.add_argument("--json", metavar="FILE")
     a = ap.parse_args(argv)
     bundle = S.load_bundle(a.models)
     log = lambda s: print(s, end="", file=sys.stderr, flush=True)  # noqa: E731
-    g = run_garbage(bundle, a.n, a.seed, log=log)
+    words = run_words(a.words, a.seed) if a.words > 0 else None
+    if words:
+        print(f"random words (no audio): {words['candidates']} candidate decodes at the worst erasure "
+              f"count, {words['accepted']} accepted (bound {words['bound']:.1e} expected)", flush=True)
+    g = run_garbage(bundle, a.n, a.seed, log=log) if a.n > 0 else None
     print(file=sys.stderr)
     noise = run_noise(bundle, a.noise_min, a.seed) if a.noise_min > 0 else None
     bound = framing.false_accept_bound()
+    if g:
+        _report(g, bound)
+    if noise:
+        print(f"real noise alone: {noise['minutes']:g} min, detections {noise['detections']}, "
+              f"invalid {noise['invalid']}, valid {noise['valid']}")
+    if a.json:
+        Path(a.json).write_text(json.dumps(dict(words=words, garbage=g, noise=noise, bound=bound), indent=1))
+    return 0
+
+
+def _report(g: dict, bound: float) -> None:
     print(f"garbage transmissions: {g['n']} ({', '.join(f'{k} {v}' for k, v in g['by_kind'].items())}), "
           f"detections {g['detections']}, decodes {g['decodes']}, {g['wall_s']:.0f} s")
     print(f"  decoded back to the real segment they were made from (not wrong): {g['recovered']}")
     print(f"  wrong valid: {g['valid']} of {g['detections']} detections "
           f"(design bound {bound:.1e} per detection -> {bound * g['detections']:.1e} expected)")
-    if noise:
-        print(f"real noise alone: {noise['minutes']:g} min, detections {noise['detections']}, "
-              f"invalid {noise['invalid']}, valid {noise['valid']}")
     if g["wrong"]:
         print("wrong valid texts: " + "; ".join(repr(t) for t in g["wrong"][:20]))
-    if a.json:
-        Path(a.json).write_text(json.dumps(dict(garbage=g, noise=noise, bound=bound), indent=1))
-    return 0
 
 
 if __name__ == "__main__":

@@ -1,14 +1,16 @@
-"""Clean-channel decode of uniformly random payloads: does the receiver know
-every token, not just what the corpus favours?
+"""Clean-channel delivery of uniformly random one-segment payloads through
+the real Receiver: does the link carry every token, not just what the corpus
+favours?
 
-    python benchmarks/random_payloads.py [--n 300] [--seed 5] [--models DIR [DIR ...]]
+    python benchmarks/random_payloads.py [--n 1000] [--seed 5] [--fec 2] [--models DIR]
 
-Each segment is a uniformly random payload (exporter.corpus.random_payload),
-framed, spoken by the first models directory's TTS through Griffin-Lim
-(exporter.measure.token_audio) and decoded from the oracle window
-(exporter.measure.decode_window) by each directory's ASR, no channel. Prints the segments that fail (CRC or payload) per ASR and the tokens
-most often missing from the failed ones. Several directories compare receivers
-on identical audio (their TTS must be the same).
+Each message is a uniformly random payload (exporter.corpus.random_payload,
+cut to one segment at --fec), framed (Frame v2) and spoken by the
+Transmitter (TTS + Griffin-Lim), laid out in streams of 50 with 0.3-1.0 s
+gaps, no channel, and fed to the streaming Receiver in 0.1 s chunks. Prints
+the exact-match rate, wrong-valid count, how many segments needed the FEC
+(and how many symbols it corrected), and the tokens most often involved in
+the failures.
 """
 from __future__ import annotations
 
@@ -23,39 +25,64 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+from benchmarks import streams as S  # noqa: E402
 from edge_runtime import framing, vocab  # noqa: E402
-from edge_runtime.inference import ModelBundle  # noqa: E402
-from edge_runtime.preamble import assemble  # noqa: E402
+from edge_runtime.config import AUDIO  # noqa: E402
 from exporter.corpus import random_payload  # noqa: E402
-from exporter.measure import decode_window, token_audio  # noqa: E402
+
+SR = AUDIO.sample_rate
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="random_payloads", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--n", type=int, default=300)
+    ap.add_argument("--n", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=5)
-    ap.add_argument("--models", nargs="+", default=[None], help="models directories (default: the shipped one)")
+    ap.add_argument("--fec", type=int, default=framing.DEFAULT_LEVEL, choices=framing.LEVELS)
+    ap.add_argument("--models", default=None)
     a = ap.parse_args(argv)
-    bundles = [ModelBundle.load(m) for m in a.models]
-    rng = np.random.default_rng(a.seed)
-    fails = [0] * len(bundles)
-    missing = [collections.Counter() for _ in bundles]
-    for i in range(a.n):
-        payload = random_payload(rng)
-        seg = framing.encode_message(payload, i % 64)[0]
-        wav = assemble(token_audio(bundles[0], seg, "tts_wav"))
-        for k, b in enumerate(bundles):
-            toks, _ = decode_window(b, wav, 0.0, len(seg))
-            got = framing.parse_segment(toks)
-            if got is None or list(got.payload) != payload:
-                fails[k] += 1
-                c = collections.Counter(seg)
-                c.subtract(collections.Counter(toks))
-                missing[k].update({vocab.TOKENS[t]: n for t, n in c.items() if n > 0})
-    print(f"random payloads: {a.n} clean segments, seed {a.seed}")
-    for b, f, miss in zip(bundles, fails, missing):
-        print(f"  {b.models_dir} ({b.provenance}): {f}/{a.n} segments failed ({100 * f / a.n:.1f}%); "
-              f"most missed: {', '.join(f'{t} {n}' for t, n in miss.most_common(6)) or '-'}")
+    from edge_runtime import Receiver, Transmitter
+
+    bundle = S.load_bundle(a.models)
+    synth = S.Synth(Transmitter(bundle=bundle, fec=a.fec))
+    rng = np.random.default_rng([a.seed, 31])
+    cap = framing.max_payload(a.fec)
+    payloads = [random_payload(rng)[:cap] for _ in range(a.n)]
+    em = wrong = fec_used = corrected = 0
+    missed: collections.Counter = collections.Counter()
+    for lo in range(0, a.n, 50):
+        batch = payloads[lo : lo + 50]
+        parts, sent = [np.zeros(SR // 2, np.float32)], []
+        pos = SR // 2
+        for p in batch:
+            wav, _ = synth(p)
+            sent.append(S.Sent(vocab.decode(p), (pos + int(0.1 * SR)) / SR, (pos + len(wav)) / SR))
+            gap = np.zeros(int(rng.uniform(0.3, 1.0) * SR), np.float32)
+            parts += [wav, gap]
+            pos += len(wav) + len(gap)
+        rx = Receiver(bundle=bundle)
+        msgs = []
+        step = int(0.1 * SR)
+        x = np.concatenate(parts)
+        for i in range(0, len(x), step):
+            msgs += rx.feed(x[i : i + step])
+        msgs += rx.flush()
+        got = [S.Received.of(m, 0.0) for m in msgs]
+        sc = S.score(sent, got)
+        em += sc.em
+        wrong += sc.wrong_valid
+        fec_used += sum(1 for m in msgs if m.valid and m.corrected)
+        corrected += sum(m.corrected for m in msgs if m.valid)
+        for t in sc.missed:
+            missed.update(vocab.encode(t, strict=False))
+        print(f"\r[random_payloads] {lo + len(batch)}/{a.n}: EM {em}", end="", file=sys.stderr, flush=True)
+    print(file=sys.stderr)
+    print(f"random payloads: {a.n} one-segment messages (<= {cap} tokens), --fec {a.fec}, seed {a.seed}, "
+          f"models {bundle.models_dir} ({bundle.provenance})")
+    print(f"  exact match {em}/{a.n} ({100 * em / a.n:.2f}%), wrong valid {wrong}; "
+          f"the FEC corrected {corrected} symbols in {fec_used} messages")
+    if missed:
+        print("  tokens of the missed messages: " +
+              ", ".join(f"{vocab.TOKENS[t]!r} {n}" for t, n in missed.most_common(8)))
     return 0
 
 

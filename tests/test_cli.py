@@ -79,6 +79,11 @@ def test_help(mod):
     (["--gap", "-1", "hi"], ["--gap"]),
     (["--bogus", "hi"], ["--bogus"]),
     (["-", "-"], ["only once"]),
+    (["--to", "63", "hi"], ["--to", "0..62"]),
+    (["--id", "64", "hi"], ["--id"]),
+    (["--fec", "4", "hi"], ["--fec"]),
+    (["--key", "/no/such/key", "hi"], ["cannot read key file"]),
+    (["x" * 2000], ["too long", "at most"]),
 ])
 def test_tx_bad_usage(args, needles, tmp_path):
     assert_usage_error(run("-m", "edge_runtime.cli_tx", *args), "artoo-tx", *needles)
@@ -121,6 +126,8 @@ def test_rx_bad_files(tmp_path):
     (["--input-gain", "loud"], ["--input-gain"]),
     (["--device", "x", "--input", "y.wav"], ["not allowed"]),
     (["--frobnicate"], ["--frobnicate"]),
+    (["--accept-from", "1,x"], ["--accept-from"]),
+    (["--id", "-1"], ["--id"]),
 ])
 def test_rx_bad_usage(args, needles):
     assert_usage_error(run("-m", "edge_runtime.cli_rx", *args), "artoo-rx", *needles)
