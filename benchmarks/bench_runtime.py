@@ -5,12 +5,14 @@
 One core: OMP_NUM_THREADS=1 (and the BLAS equivalents) are set before numpy and
 onnxruntime are imported, and the ONNX sessions get 1 intra-op thread. Figures:
 
-* TX: ``Transmitter.synthesize`` of a 20-character message (20 tokens + 8
-  framing = one 28-token segment): tokenise + framing + TTS + Griffin-Lim
+* TX: ``Transmitter.synthesize`` of a 20-character message (one Frame v2
+  segment at the default FEC level: SOS, 3 header digits, 20 payload tokens,
+  13 parity symbols, EOS = 38 tokens): tokenise + framing + TTS + Griffin-Lim
   (AUDIO.gl_iters iterations) + preamble; median of --runs after 3 warm-ups; target <= 25 ms.
   Broken down into TTS (ONNX) and Griffin-Lim.
 * RX decode of one 20-character message window (first token .. end + tail):
-  log-mel + ASR (ONNX) + greedy CTC + CRC/framing parse; median; target <= 5 ms.
+  log-mel + ASR (ONNX) + greedy CTC + Reed-Solomon decode and frame parse
+  (framing.parse_segment); median; target <= 5 ms.
 * ``artoo-rx --input stream.wav --json`` on a 60 s stream (14 messages, real
   noise at 10 dB) as a subprocess: wall time including start-up (Python,
   imports, model load, WAV load) / 60 s = real-time factor, median of

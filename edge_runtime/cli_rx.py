@@ -319,24 +319,26 @@ def _main(argv: list[str] | None) -> int:
         return 0
     if a.threads < 1:
         p.error("--threads must be >= 1")
+    key = load_key(a.key)                         # bad key file: exit 2 before the audio
     wav = None
     if a.input is not None:
         wav = audio_io.load_wav(a.input, SR)     # bad file: exit 2 before loading models
         log.info("%s: %.2f s of audio", a.input, len(wav) / SR)
     elif a.device:
         audio_io.find_device(a.device, kind="input")   # unknown device: exit 2
-    from .receiver import Receiver
-
-    key = load_key(a.key)
-    replay = None
-    if key is not None:
-        from .seqstate import state_dir
-
-        replay = str(state_dir() / f"replay-{'any' if a.id is None else a.id}.json")
-    rx = Receiver(bundle=load_bundle(a.models, a.threads), my_id=a.id,
-                  accept_from=a.accept_from, key=key, replay_state=replay)
-    out = Output(a.json, a.show_invalid, a.exec_cmd)
+    # The signal handlers go in before the (slow) model load: SIGTERM during
+    # start-up is a clean stop too.
     with StopFlag() as stop:
+        from .receiver import Receiver
+
+        replay = None
+        if key is not None:
+            from .seqstate import state_dir
+
+            replay = str(state_dir() / f"replay-{'any' if a.id is None else a.id}.json")
+        rx = Receiver(bundle=load_bundle(a.models, a.threads), my_id=a.id,
+                      accept_from=a.accept_from, key=key, replay_state=replay)
+        out = Output(a.json, a.show_invalid, a.exec_cmd)
         try:
             if wav is not None:
                 run_file(wav, rx, out, stop, a.input_gain)

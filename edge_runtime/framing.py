@@ -36,9 +36,11 @@ are never parity symbols.
 Speakable symbols. The ASR cannot emit blank (0) or pad (1) and never learnt
 unk (5); SOS/EOS delimit the span. A parity symbol is arbitrary, so the
 transmitter *salts* the codeword: it advances the sequence number (single
-segment) or the SALT digit (segmented) until every parity symbol is speakable
-(p ~ (123/128)^r per try; 1.7 tries on average at r = 12). A decoded codeword
-with an unspeakable symbol is rejected.
+segment, 16 values on the air) or the SALT digit (segmented, 64) until every
+parity symbol is speakable (p ~ (123/128)^r per try; 1.6 tries on average at
+r = 12). When no sequence value works (p ~ 2e-3 at --fec 3), a one-segment
+message goes out in the segmented layout. A decoded codeword with an
+unspeakable symbol is rejected.
 
 Parity and the FEC level (``--fec``). ``r = CHECK_SYMBOLS + c`` where the
 decoder spends at most ``c`` on corrections (an erasure costs 1, an error 2)
@@ -47,8 +49,8 @@ and never touches the ``CHECK_SYMBOLS`` = 4 check symbols:
 ==========  ======================  =====================================
 level       c (correction symbols)  payload tokens per segment (single)
 ==========  ======================  =====================================
-1 light     2 + d // 10             33
-2 default   4 + d // 4              27
+1 light     2 + d // 10             34
+2 default   4 + d // 4              28
 3 strong    6 + d                   15
 ==========  ======================  =====================================
 
@@ -59,7 +61,7 @@ for e erasures; the worst case over e is e = c, i.e. ``128^-4 = 3.7e-9`` per
 candidate, and every error the decoder may correct instead of an erasure
 divides that by about 128 / n. The receiver's whole schedule per detection
 (levels x candidate words x erasure counts x windows, all counted by
-:func:`false_accept_bound`) sums to 2.1e-7 wrong-valid segments per
+:func:`false_accept_bound`) sums to 3.1e-7 wrong-valid segments per
 detection, under the 1e-6 target, before the structural
 checks (header digit ranges: 1/8; speakable parity; dest filter) that reject
 most of the remaining words. A segmented message additionally needs its
