@@ -29,9 +29,9 @@ be delivered as one; an authenticated message carries seq bits 4..15
 (2 digits) and a 36-bit truncated HMAC-SHA256 tag (6 digits, :mod:`.auth`).
 
 Why SOS and EOS stay: without them the shipped ASR (trained on SOS..EOS frames)
-hallucinates an SOS over the first token and an EOS over the last (token error
-rate at -5 dB 3.9% with both, 17.4% without; benchmarks/frame_layout.py). They
-are never parity symbols.
+reads an SOS over the first token and an EOS over the last (token error rate
+at -5 dB 1.8% with both, 13.7% with neither, first token wrong in 77 of 80;
+``python benchmarks/frame_layout.py``). They are never parity symbols.
 
 Speakable symbols. The ASR cannot emit blank (0) or pad (1) and never learnt
 unk (5); SOS/EOS delimit the span. A parity symbol is arbitrary, so the
