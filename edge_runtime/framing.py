@@ -528,7 +528,9 @@ class Reassembler:
     message has arrived (at once for one-segment messages), else None.
     Messages are keyed by (sender, seq): the same text sent twice is two
     messages; the same transmission heard twice (a retransmission, an echo)
-    within ``dedupe_s`` is delivered once. Partials without progress for
+    within ``dedupe_s`` is delivered once. A *different* payload under a key
+    delivered recently is a new message (the 4-bit seq on the air wrapped, or
+    the sender's counter was reset), not a duplicate. Partials without progress for
     ``timeout_s`` are dropped; at most ``max_partial`` partials and
     ``max_history`` delivered keys are remembered, so memory is bounded.
     ``t`` is a caller-supplied monotonic time in seconds.
@@ -541,7 +543,8 @@ class Reassembler:
         self.max_partial = int(max_partial)
         self.max_history = int(max_history)
         self._partials: OrderedDict[tuple[int, int], _Partial] = OrderedDict()
-        self._history: OrderedDict[tuple[int, int], float] = OrderedDict()
+        # (sender, seq mod 16) -> (delivery time, the payload of each segment)
+        self._history: OrderedDict[tuple[int, int], tuple[float, tuple]] = OrderedDict()
 
     def __len__(self) -> int:
         return len(self._partials)
@@ -549,13 +552,8 @@ class Reassembler:
     def _expire(self, t: float) -> None:
         for k in [k for k, p in self._partials.items() if t - p.last_t > self.timeout_s]:
             del self._partials[k]
-        for k in [k for k, td in self._history.items() if t - td > self.dedupe_s]:
+        for k in [k for k, (td, _) in self._history.items() if t - td > self.dedupe_s]:
             del self._history[k]
-
-    def seen(self, sender: int, seq: int, t: float) -> bool:
-        """Whether (sender, seq) was delivered within dedupe_s of t."""
-        self._expire(float(t))
-        return (sender, seq) in self._history
 
     def forget(self, sender: int, seq: int) -> None:
         """Undo a delivery (the receiver refused the message, e.g. a bad tag)."""
@@ -567,8 +565,12 @@ class Reassembler:
         t = float(t)
         self._expire(t)
         key = (seg.sender, seg.seq % SEQ_MOD)
-        if key in self._history:
-            return None
+        hist = self._history.get(key)
+        if hist is not None:
+            held = hist[1]
+            if len(held) == seg.count and held[seg.index] == seg.payload:
+                return None           # the same transmission again
+            del self._history[key]    # another message under a reused key
         part = self._partials.get(key)
         if part is not None and (part.count != seg.count or
                                  (seg.index in part.segments and
@@ -591,7 +593,7 @@ class Reassembler:
         if lastseg.msg_crc is not None and lastseg.msg_crc != message_crc(
                 seg.sender, lastseg.dest, lastseg.seq, seg.count, ids):
             return None               # segments of different messages
-        self._history[key] = t
+        self._history[key] = (t, tuple(s.payload for s in segs))
         self._history.move_to_end(key)
         while len(self._history) > self.max_history:
             self._history.popitem(last=False)

@@ -268,3 +268,15 @@ def test_unsaltable_single_segment_falls_back_to_the_segmented_layout(monkeypatc
         r = Reassembler()
         assert [r.add(parse_segment(s), 0) for s in f.segments][-1].ids == ids
     assert fallbacks >= 10
+
+
+def test_a_different_payload_under_a_recent_key_is_a_new_message():
+    """The on-air seq is 4 bits: 16 messages later the key comes back. A
+    different payload under it is delivered; the same one is a duplicate."""
+    r = Reassembler(dedupe_s=10.0)
+    a = encode_message(vocab.encode("<LEFT>"), 3, sender=1)[0]
+    b = encode_message(vocab.encode("<RIGHT>"), 3 + 16, sender=1)[0]
+    assert parse_segment(a).seq == parse_segment(b).seq
+    assert r.add(parse_segment(a), 0.0).ids == vocab.encode("<LEFT>")
+    assert r.add(parse_segment(b), 1.0).ids == vocab.encode("<RIGHT>")
+    assert r.add(parse_segment(b), 2.0) is None
