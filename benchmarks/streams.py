@@ -40,7 +40,7 @@ Plus **noise only**: 60 s of real noise alone (5 s from each of the 12 recording
 concatenated, seeded offsets) must give no valid message.
 
 ``realdata`` is used for evaluation and testing only (never training). Its
-location: $ARTOO_REALDATA, else ``<repo>/../shared/realdata``.
+location: $ARTOO_REALDATA, else ``<repo>/data/realdata`` (see data/README.md).
 """
 from __future__ import annotations
 
@@ -77,7 +77,7 @@ TARGETS = {"em_5db": 0.95, "wrong_valid": 0.005, "noise_valid": 0}
 # ----------------------------------------------------------------------------- realdata
 def realdata_dir() -> Path:
     env = os.environ.get("ARTOO_REALDATA")
-    return Path(env) if env else (REPO.parent / "shared" / "realdata").resolve()
+    return Path(env) if env else REPO / "data" / "realdata"
 
 
 def realdata_manifest() -> dict[str, dict]:

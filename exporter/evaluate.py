@@ -69,7 +69,7 @@ from .metrics import edit_distance  # noqa: E402
 SR = AUDIO.sample_rate
 HOP = AUDIO.hop
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_REALDATA = REPO.parent / "shared" / "realdata"
+DEFAULT_REALDATA = REPO / "data" / "realdata"
 TAIL = int(round(FRAME.tail_s * SR))
 GGWAVE_MAX_CHARS = 140
 
@@ -1057,7 +1057,7 @@ def build_tables(results: dict, meta: dict) -> list[Table]:
         better = ["low"] * len(cols)
         _add_n(rows, results, "e2", cols, labels, better)
         t = Table("e2", "Table 2 (paper tab:multinoise): CER (%) by noise type at 5 dB SNR. 'Real noise' (not in the paper): "
-                  "the 12 recordings of ../shared/realdata/noise, one per message in turn, random crop.", "System", labels, better, rows)
+                  "the 12 recordings of data/realdata/noise, one per message in turn, random crop.", "System", labels, better, rows)
         tabs.append(t)
         d = _drop_table(results, "e2", cols, labels[:-1], meta, "Table 2b: silent-drop rate / wrong-but-returned rate of the peers per noise type.")
         if d:
@@ -1154,7 +1154,7 @@ def build_tables(results: dict, meta: dict) -> list[Table]:
             rows.append(Row(c.label, "ablation", c.name, [v1, v2, None, None, None],
                             [s1, s2, f"{p[0]:g}" if p else DASH, f"{p[1]:g}" if p else DASH, n]))
         t = Table("e6", "Table 6 (paper tab:channel): CER (%) under individual distortions, co-trained TTS_WAV vs PS_WAV "
-                  "(procedural synthesizer, same co-trained receiver). Measured rooms: the RIRs of ../shared/realdata/rir (convolved, evaluation only).",
+                  "(procedural synthesizer, same co-trained receiver). Measured rooms: the RIRs of data/realdata/rir (convolved, evaluation only).",
                   "Channel effect", ["TTS_WAV", "PS_WAV", "paper TTS_WAV", "paper PS_WAV", "n"], [None] * 5, rows)
         worse = [r.label for r in rows if r.values[0] is not None and r.values[1] is not None and _num(r.texts[0]) > _num(r.texts[1])]
         cmp = [r for r in rows if r.values[0] is not None and r.values[1] is not None]
@@ -1317,7 +1317,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--experiments", default=",".join(map(str, EXPERIMENTS)), help="subset of 1..8")
     p.add_argument("--lengths", default=",".join(map(str, LENGTHS)), help="message lengths (chars) for experiment 4")
     p.add_argument("--threads", type=int, default=2, help="CPU threads for torch / onnxruntime / Whisper")
-    p.add_argument("--realdata", type=Path, default=None, help="folder with noise/ and rir/ (default ../shared/realdata)")
+    p.add_argument("--realdata", type=Path, default=None, help="folder with noise/ and rir/ (default data/realdata)")
     p.add_argument("--no-progress", action="store_true")
     return p
 

@@ -3,6 +3,7 @@ alarms on real noise; streaming == batch; speed."""
 from __future__ import annotations
 
 import glob
+from pathlib import Path
 import time
 
 import numpy as np
@@ -21,7 +22,7 @@ from edge_runtime.preamble import (
 
 SR = 16_000
 TOL = int(0.002 * SR)  # +-2 ms
-NOISE_FILES = sorted(glob.glob("/work/shared/realdata/noise/*.wav"))
+NOISE_FILES = sorted(glob.glob(str(Path(__file__).resolve().parents[1] / "data" / "realdata" / "noise" / "*.wav")))
 
 
 def make_stream(seed: int = 0):

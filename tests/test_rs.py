@@ -7,7 +7,7 @@ from math import comb
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from edge_runtime import rs
@@ -64,6 +64,7 @@ def _corrupted(draw, beyond: bool = False):
         if t_min > n - e:
             e, t_min = n, 0
         t = draw(st.integers(t_min, max(t_min, min(n - e, t_min + 3))))
+        assume(2 * t + e > radius)      # a word shorter than the radius cannot be beyond it
     else:
         e = draw(st.integers(0, radius))
         t = draw(st.integers(0, (radius - e) // 2))

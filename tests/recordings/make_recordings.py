@@ -10,8 +10,8 @@ then passed through one of:
   (``bash tests/audio_loopback/setup.sh``): played on the output device
   matching "sink", recorded from the input device matching "monitor", in this
   process (PortAudio, 16 kHz);
-* a measured room (``../shared/realdata/rir``) and real noise
-  (``../shared/realdata/noise``) at a stated SNR (active-signal power over
+* a measured room (``data/realdata/rir``) and real noise
+  (``data/realdata/noise``) at a stated SNR (active-signal power over
   noise power, ``exporter.channel.active_power``, measured after the room);
 * both: the room and noise rendered first, then played through the loopback.
 
@@ -216,7 +216,7 @@ def decode(wav: np.ndarray, bundle) -> list[dict]:
 
 _OPENAIR = "www.openairlib.net (OpenAIR, University of York)"
 _CCBY4 = "CC BY 4.0 (https://creativecommons.org/licenses/by/4.0/)"
-# Credits for the CC-BY material (from ../shared/realdata/licenses/ and manifest.json).
+# Credits for the CC-BY material (from data/realdata/licenses/ and manifest.json).
 CREDITS = {
     "rir/rir_openair_genesis6_studio_live_room_W.wav":
         f'"Genesis 6 Studio Live Room" impulse response by {_OPENAIR}, '
@@ -248,8 +248,8 @@ def source_entry(rel: str, meta: dict, **extra) -> dict:
     attribution = None
     if "CC-BY" in lic.replace(" ", "-").upper():
         attribution = (f"{CREDITS.get(rel) or e.get('source', '?')}; via {e.get('source', '?')}; "
-                       f"converted to 16 kHz mono by ../shared/realdata/{rel}; scaled and mixed here")
-    d = dict(path=f"../shared/realdata/{rel}", what=e.get("what"), source=e.get("source"), license=lic)
+                       f"converted to 16 kHz mono by data/realdata/{rel}; scaled and mixed here")
+    d = dict(path=f"data/realdata/{rel}", what=e.get("what"), source=e.get("source"), license=lic)
     if attribution:
         d["attribution"] = attribution
     d.update(extra)
@@ -286,7 +286,7 @@ def readme(manifest: dict) -> str:
                          for t in e["messages"]).replace("|", "\\|")
         L.append(f"| {e['file']} | {e['seconds']:.1f} | {e['condition']} | {msgs} |")
     L += ["", "## Sources and licences", "",
-          "Material from `../shared/realdata` (used for testing and evaluation only, never for training):", ""]
+          "Material from `data/realdata` (used for testing and evaluation only, never for training):", ""]
     seen = {}
     for e in manifest["files"]:
         for s in e["sources"]:
@@ -382,7 +382,7 @@ def main(argv: list[str] | None = None) -> int:
                     tts_sha256=(graphs.get("tts") or {}).get("sha256"),
                     asr_sha256=(graphs.get("asr") or {}).get("sha256")) if not a.check_only
         else old.get("models"),
-        licenses=("Recordings made from ../shared/realdata keep their sources' licences; "
+        licenses=("Recordings made from data/realdata keep their sources' licences; "
                   "CC-BY sources are attributed in each file's 'sources'. Used for testing "
                   "and evaluation only, never for training."),
         files=[entries[n] for n in names if n in entries])
