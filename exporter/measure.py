@@ -118,7 +118,11 @@ def measure(bundle, payloads: list[list[int]], paths: list[str], rows: list[str]
     total = len(paths) * len(rows) * len(payloads)
     done, t0 = 0, time.time()
     for path in paths:
-        segs = [framing.encode_message(p, framing.new_msg_id(p))[0] for p in payloads]
+        # One Frame v2 segment per message (seq = index); a payload longer than
+        # a segment holds (28 tokens at the default level) is scored on the
+        # part its first segment carries.
+        segs = [framing.encode_message(p, i)[0] for i, p in enumerate(payloads)]
+        refs = [list(framing.parse_segment(s).payload) for s in segs]
         audio = [assemble(token_audio(bundle, s, path)) for s in segs]
         out[path] = {}
         for row in rows:
@@ -132,8 +136,8 @@ def measure(bundle, payloads: list[list[int]], paths: list[str], rows: list[str]
                 done += 1
                 if progress and done % 50 == 0:
                     print(f"\r[measure] {done}/{total} ({time.time() - t0:.0f}s)", end="", file=sys.stderr, flush=True)
-            em = float(np.mean([h == p for h, p in zip(hyps, payloads)]))
-            out[path][row] = {"cer": round(100 * corpus_cer(payloads, hyps), 2), "em": round(100 * em, 1), "crc_valid": round(100 * valid / len(segs), 1)}
+            em = float(np.mean([h == p for h, p in zip(hyps, refs)]))
+            out[path][row] = {"cer": round(100 * corpus_cer(refs, hyps), 2), "em": round(100 * em, 1), "crc_valid": round(100 * valid / len(segs), 1)}
     if progress:
         print(file=sys.stderr)
     return out
