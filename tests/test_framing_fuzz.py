@@ -3,6 +3,8 @@ that was not sent, corrects what it promises; the reassembler never yields a
 wrong message."""
 from __future__ import annotations
 
+import dataclasses
+
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -26,7 +28,7 @@ def test_arbitrary_ints_never_crash(tokens):
 @given(st.lists(st.one_of(st.sampled_from([2, 3, 2, 3, 0, 1]), st.integers(0, 130)), max_size=60))
 def test_token_like_sequences_never_valid(tokens):
     # a random token string is accepted with p <~ 1e-8: never in 80 examples
-    assert parse_segment([2, *tokens, 3]) is None or False
+    assert parse_segment([2, *tokens, 3]) is None
 
 
 @FAST
@@ -65,8 +67,7 @@ def test_substitutions_within_radius_always_corrected(ids, sender, data):
     for p in pos:
         word[p] = data.draw(st.sampled_from([v for v in framing.SPEAKABLE if v != word[p]]))
     seg = parse_segment([2, *word, 3])
-    assert seg is not None and seg == parse_segment(s).__class__(**{**parse_segment(s).__dict__,
-                                                                   "corrected": len(pos)})
+    assert seg == dataclasses.replace(parse_segment(s), corrected=len(pos))
 
 
 @FAST
