@@ -79,7 +79,7 @@ from typing import Callable, Iterable, Sequence
 
 from . import rs
 from .config import FRAME
-from .vocab import BLANK, EOS, PAD, SOS, SPACE, UNK, VOCAB_SIZE
+from .vocab import BLANK, EOS, PAD, SOS, SPACE, TOKENS, UNK, VOCAB_SIZE
 
 DIGIT_BASE = 6          # digit d is token id DIGIT_BASE + d
 N_DIGITS = 64
@@ -511,6 +511,7 @@ class Assembled:
     seq: int
     ids: list[int]
     segments: tuple[Segment, ...]
+    duplicate: bool = False    # a copy of a message delivered before (add(report_duplicates=True))
 
     @property
     def authenticated(self) -> bool:
@@ -527,24 +528,35 @@ class Reassembler:
     ``add(seg, t)`` returns an :class:`Assembled` once every segment of a
     message has arrived (at once for one-segment messages), else None.
     Messages are keyed by (sender, seq): the same text sent twice is two
-    messages; the same transmission heard twice (a retransmission, an echo)
-    within ``dedupe_s`` is delivered once. A *different* payload under a key
-    delivered recently is a new message (the 4-bit seq on the air wrapped, or
-    the sender's counter was reset), not a duplicate. Partials without progress for
-    ``timeout_s`` are dropped; at most ``max_partial`` partials and
-    ``max_history`` delivered keys are remembered, so memory is bounded.
-    ``t`` is a caller-supplied monotonic time in seconds.
+    messages; the same transmission heard again is delivered once if it comes
+    (a) within ``dedupe_s`` of the first delivery (an echo, a second
+    microphone), or (b) within ``retry_s`` and nothing newer has been heard
+    from that sender since: a stop-and-wait sender (:mod:`edge_runtime.link`)
+    repeats a message until it is acknowledged and never goes back, so a copy
+    of its latest message is a retransmission, while one from 16 messages ago
+    is a new message whose 4-bit seq wrapped. A *different* payload under a
+    key delivered recently is a new message (the seq wrapped, or the sender's
+    counter was reset). With ``report_duplicates=True`` the last segment of a
+    duplicate returns the earlier message with ``duplicate=True`` (so a link
+    can acknowledge a retransmission again) instead of None.
+
+    Partials without progress for ``timeout_s`` are dropped; at most
+    ``max_partial`` partials and ``max_history`` delivered keys are
+    remembered, so memory is bounded. ``t`` is a caller-supplied monotonic
+    time in seconds.
     """
 
     def __init__(self, dedupe_s: float = 10.0, timeout_s: float = 60.0,
-                 max_partial: int = 32, max_history: int = 256) -> None:
+                 max_partial: int = 32, max_history: int = 256, retry_s: float = 60.0) -> None:
         self.dedupe_s = float(dedupe_s)
+        self.retry_s = max(float(retry_s), self.dedupe_s)
         self.timeout_s = float(timeout_s)
         self.max_partial = int(max_partial)
         self.max_history = int(max_history)
         self._partials: OrderedDict[tuple[int, int], _Partial] = OrderedDict()
-        # (sender, seq mod 16) -> (delivery time, the payload of each segment)
-        self._history: OrderedDict[tuple[int, int], tuple[float, tuple]] = OrderedDict()
+        # (sender, seq mod 16) -> (delivery time, the message)
+        self._history: OrderedDict[tuple[int, int], tuple[float, Assembled]] = OrderedDict()
+        self._latest: dict[int, tuple[int, int]] = {}   # sender -> key of its newest message
 
     def __len__(self) -> int:
         return len(self._partials)
@@ -552,24 +564,42 @@ class Reassembler:
     def _expire(self, t: float) -> None:
         for k in [k for k, p in self._partials.items() if t - p.last_t > self.timeout_s]:
             del self._partials[k]
-        for k in [k for k, (td, _) in self._history.items() if t - td > self.dedupe_s]:
+        for k in [k for k, (td, _) in self._history.items() if t - td > self.retry_s]:
             del self._history[k]
 
     def forget(self, sender: int, seq: int) -> None:
         """Undo a delivery (the receiver refused the message, e.g. a bad tag)."""
-        self._history.pop((int(sender), int(seq) % SEQ_MOD), None)
+        key = (int(sender), int(seq) % SEQ_MOD)
+        self._history.pop(key, None)
+        if self._latest.get(key[0]) == key:
+            del self._latest[key[0]]
 
-    def add(self, seg: Segment, t: float) -> Assembled | None:
+    def _duplicate(self, seg: Segment, key: tuple[int, int], t: float) -> Assembled | None | bool:
+        """The earlier message if ``seg`` repeats it, False if ``key`` now
+        names another message, None if ``key`` is free."""
+        hist = self._history.get(key)
+        if hist is None:
+            return None
+        td, held = hist
+        if len(held.segments) != seg.count or held.segments[seg.index].payload != seg.payload:
+            return False
+        if t - td <= self.dedupe_s or self._latest.get(seg.sender) == key:
+            return held
+        return False
+
+    def add(self, seg: Segment, t: float, report_duplicates: bool = False) -> Assembled | None:
         if not (0 <= seg.index < seg.count <= MAX_SEGMENTS) or not seg.payload:
             return None
         t = float(t)
         self._expire(t)
         key = (seg.sender, seg.seq % SEQ_MOD)
-        hist = self._history.get(key)
-        if hist is not None:
-            held = hist[1]
-            if len(held) == seg.count and held[seg.index] == seg.payload:
-                return None           # the same transmission again
+        dup = self._duplicate(seg, key, t)
+        if dup:
+            assert isinstance(dup, Assembled)
+            if report_duplicates and seg.last:
+                return Assembled(dup.sender, dup.dest, dup.seq, dup.ids, dup.segments, duplicate=True)
+            return None
+        if dup is False:
             del self._history[key]    # another message under a reused key
         part = self._partials.get(key)
         if part is not None and (part.count != seg.count or
@@ -593,8 +623,34 @@ class Reassembler:
         if lastseg.msg_crc is not None and lastseg.msg_crc != message_crc(
                 seg.sender, lastseg.dest, lastseg.seq, seg.count, ids):
             return None               # segments of different messages
-        self._history[key] = (t, tuple(s.payload for s in segs))
+        msg = Assembled(lastseg.sender, lastseg.dest, lastseg.seq, ids, segs)
+        self._history[key] = (t, msg)
         self._history.move_to_end(key)
+        self._latest[seg.sender] = key
         while len(self._history) > self.max_history:
             self._history.popitem(last=False)
-        return Assembled(lastseg.sender, lastseg.dest, lastseg.seq, ids, segs)
+        return msg
+
+
+# ----------------------------------------------------------------------------- acknowledgements
+ACK = TOKENS.index("<ACK>")     # 108 in the shared vocabulary
+ACK_SEQ_DIGITS = {False: 1, True: 3}   # seq mod 16 / the full 16-bit authenticated seq
+
+
+def ack_payload(seq: int, authenticated: bool = False) -> list[int]:
+    """The payload of an acknowledgement of message ``seq``: ``<ACK>`` and the
+    acknowledged sequence number in digits. The frame's SENDER is the
+    acknowledging robot and its DEST the robot acknowledged; an ACK is one
+    short segment that bypasses reassembly and de-duplication (every copy of
+    a retransmitted message is acknowledged again)."""
+    mod = AUTH_SEQ_MOD if authenticated else SEQ_MOD
+    return [ACK, *_to_digits(int(seq) % mod, ACK_SEQ_DIGITS[bool(authenticated)])]
+
+
+def parse_ack(ids: Sequence[int]) -> int | None:
+    """The sequence number an acknowledgement payload names, else None. A
+    payload of ``<ACK>`` plus exactly 1 (or 3) digit tokens is an ACK."""
+    if len(ids) < 2 or ids[0] != ACK or len(ids) - 1 not in ACK_SEQ_DIGITS.values():
+        return None
+    v = _from_digits(ids[1:])
+    return v if v >= 0 else None

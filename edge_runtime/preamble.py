@@ -310,3 +310,62 @@ def find_preambles(wav: np.ndarray, threshold: float = DEFAULT_THRESHOLD, frame:
     """All preambles in a recording (batch form of :class:`PreambleScanner`)."""
     sc = PreambleScanner(threshold=threshold, frame=frame, cfg=cfg)
     return sc.push(wav) + sc.flush()
+
+
+class ChirpSensor:
+    """Low-latency chirp *onset* sensing for listen-before-talk.
+
+    The scanner above reports a chirp up to ~1.5 s after it (one 16384-sample
+    block plus the peak-picking spacing), too late to keep a second robot off
+    the air. This sensor scores only the chirp's first ``head_s`` against each
+    new position as samples arrive (the same band-passed analytic matched
+    filter, zero drift only, no peak picking), so a talker is seen ~``head_s``
+    after its chirp starts. Threshold 0.5: with the 40 ms head, a chirp scores
+    ~0.76 at -10 dB mixed noise (white + pink + brown, against the token
+    audio's active power) and the 12 real noise recordings at most 0.37.
+
+    ``push(x)`` returns the scores' maximum over the positions completed by
+    ``x`` and whether it reached ``threshold``.
+    """
+
+    def __init__(self, head_s: float = 0.04, threshold: float = 0.5,
+                 frame: FrameConfig = FRAME, cfg: AudioConfig = AUDIO, n_fft: int = 4096) -> None:
+        self.threshold = float(threshold)
+        tmpl = np.asarray(chirp(frame, cfg), np.float64)[: int(round(head_s * cfg.sample_rate))]
+        self.m = len(tmpl)
+        self.n_fft = int(n_fft)
+        self.keep = self.n_fft // 2
+        if self.m + FIR_TAPS >= self.keep // 2:
+            raise ValueError("head_s too long for n_fft")
+        h = np.fft.fft(_fir(cfg), self.n_fft)
+        h[self.n_fft // 2:] = 0.0           # analytic: positive frequencies only
+        self._w = h
+        b = np.fft.fft(tmpl, self.n_fft) * h
+        self._bconj = np.conj(b)
+        self._bnorm = float(np.sqrt(np.sum(np.abs(np.fft.ifft(b)) ** 2)))
+        self._buf = np.zeros(0, np.float64)
+        self._new = 0                        # samples not yet scored as a window end
+
+    def push(self, x: np.ndarray) -> tuple[bool, float]:
+        x = np.asarray(x, np.float64).reshape(-1)
+        self._buf = np.concatenate((self._buf, x))[-self.keep:]
+        self._new = min(self._new + len(x), len(self._buf) - self.m)
+        if self._new <= 0 or len(self._buf) < self.m + 1:
+            return False, 0.0
+        z_f = np.fft.fft(self._buf, self.n_fft) * self._w
+        corr = np.abs(np.fft.ifft(z_f * self._bconj))
+        z = np.fft.ifft(z_f)
+        # The band-passed template spans m + FIR_TAPS - 1 samples, so the
+        # energy window does too (Cauchy-Schwarz: the score stays in [0, 1]).
+        mw = self.m + FIR_TAPS - 1
+        e = np.concatenate(([0.0], np.cumsum(np.abs(z[: len(self._buf) + FIR_TAPS]) ** 2)))
+        n_lags = len(self._buf) - self.m + 1
+        lags = np.arange(n_lags - self._new, n_lags)
+        en = e[lags + mw] - e[lags]
+        # relative floor as in the scanner, plus an absolute one: digital
+        # near-silence must not score as a perfect match
+        floor = 1e-6 * e[-1] * mw / max(1, len(self._buf)) + 1e-7 * mw
+        s = corr[lags] / (self._bnorm * np.sqrt(np.maximum(en, 0.0) + floor))
+        self._new = 0
+        peak = float(min(s.max(), 1.0)) if s.size else 0.0
+        return peak >= self.threshold, peak

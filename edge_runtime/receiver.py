@@ -42,7 +42,7 @@ from __future__ import annotations
 import json
 import logging
 import math
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import asdict, dataclass, field
 from typing import Any, Iterable, Sequence
 
@@ -84,7 +84,8 @@ class Message:
     seq: int | None = None
     authenticated: bool = False
     corrected: int = 0         # symbols the FEC corrected, all segments
-    reason: str | None = None  # why a message is not valid
+    reason: str | None = None  # why a message is not valid ("duplicate": a copy of one delivered)
+    ack: int | None = None     # an acknowledgement (framing.ack_payload) of this seq of ``dest``
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -319,14 +320,15 @@ class Receiver:
         self.capacity = self.window + self.latency + self.noise_len + chirp_guard + SR
         self.reassembler = framing.Reassembler(dedupe_s=dedupe_s)
         self.stats = dict(detections=0, decodes=0, segments=0, valid=0, invalid=0,
-                          recovered=0, corrected=0, not_for_us=0, refused=0, overflows=0,
-                          skipped_samples=0, late=0)
+                          recovered=0, corrected=0, not_for_us=0, refused=0, duplicates=0,
+                          acks=0, own=0, overflows=0, skipped_samples=0, late=0)
         self._buf = np.zeros(0, np.float32)
         self._buf_start = 0            # absolute index of self._buf[0]
         self._end = 0                  # absolute index just past the last sample
         self._scanner = PreambleScanner(threshold=self.threshold)
         self._scan_offset = 0          # absolute index of the scanner's sample 0
         self._pending: list[_Pending] = []
+        self.recent_chirps: deque[float] = deque(maxlen=16)   # chirp starts (stream s), newest last
         self._seg_info: OrderedDict[tuple[int, int], dict[int, _SegInfo]] = OrderedDict()
 
     # ------------------------------------------------------------------ public
@@ -440,6 +442,7 @@ class Receiver:
             chirp_start = int(d.chirp_start) + self._scan_offset
             token_start = int(d.token_start) + self._scan_offset
             self.stats["detections"] += 1
+            self.recent_chirps.append(chirp_start / SR)
             if token_start < self._buf_start:
                 self.stats["late"] += 1
                 log.warning("detection at %.2f s arrived after its audio left the buffer",
@@ -710,6 +713,11 @@ class Receiver:
         assert seg is not None
         self.stats["segments"] += 1
         self.stats["corrected"] += seg.corrected
+        if self.my_id is not None and seg.sender == self.my_id:
+            self.stats["own"] += 1        # our own voice, heard back from the room
+            return []
+        if seg.count == 1 and framing.parse_ack(seg.payload) is not None:
+            return self._ack(p, att, seg)
         key = (seg.sender, seg.seq % framing.SEQ_MOD)
         info = self._seg_info.pop(key, {})
         horizon = p.chirp_start - int(self.reassembler.timeout_s * SR)
@@ -721,10 +729,13 @@ class Receiver:
         log.debug("segment %d/%d from %d seq %d at %.2f s (%d tokens, %d corrected)",
                   seg.index + 1, seg.count, seg.sender, seg.seq, p.chirp_start / SR,
                   len(seg.payload), seg.corrected)
-        msg = self.reassembler.add(seg, p.token_start / SR)
+        msg = self.reassembler.add(seg, p.token_start / SR, report_duplicates=True)
         if msg is None:
             return []
-        self._seg_info.pop(key, None)
+        if msg.duplicate:
+            info = {seg.index: info[seg.index]}
+        else:
+            self._seg_info.pop(key, None)
         parts = [info[i] for i in sorted(info) if i < seg.count]
         posts = [q for s in parts for q in s.posteriors]
         snrs = [s.snr_db for s in parts if s.snr_db is not None]
@@ -737,14 +748,15 @@ class Receiver:
             segments=seg.count, sender=msg.sender,
             dest=None if msg.dest == framing.BROADCAST else msg.dest, seq=msg.seq,
             authenticated=False, corrected=sum(s.corrected for s in msg.segments))
-        if self.my_id is not None and msg.dest not in (self.my_id, framing.BROADCAST):
-            self.stats["not_for_us"] += 1
-            log.debug("message from %d to %d ignored (we are %d)", msg.sender, msg.dest, self.my_id)
+        if not self._for_us(msg.sender, msg.dest):
             return []
-        if self.accept_from is not None and msg.sender not in self.accept_from:
-            self.stats["not_for_us"] += 1
-            log.debug("message from %d ignored (--accept-from)", msg.sender)
-            return []
+        if msg.duplicate:
+            # Not delivered again; reported (valid: false) so that a link
+            # acknowledges a retransmission whose first ACK was lost.
+            self.stats["duplicates"] += 1
+            out.valid, out.reason = False, "duplicate"
+            out.authenticated = self.key is not None and msg.authenticated
+            return [out]
         reason = self._authenticate(msg, out)
         if reason is not None:
             self.reassembler.forget(msg.sender, msg.seq)  # a forgery must not mask the real one
@@ -753,6 +765,40 @@ class Receiver:
             log.info("message from %d seq %d refused: %s", msg.sender, msg.seq, reason)
             return [out]
         self.stats["valid"] += 1
+        return [out]
+
+    def _for_us(self, sender: int, dest: int) -> bool:
+        if self.my_id is not None and dest not in (self.my_id, framing.BROADCAST):
+            self.stats["not_for_us"] += 1
+            log.debug("frame from %d to %d ignored (we are %d)", sender, dest, self.my_id)
+            return False
+        if self.accept_from is not None and sender not in self.accept_from:
+            self.stats["not_for_us"] += 1
+            log.debug("frame from %d ignored (--accept-from)", sender)
+            return False
+        return True
+
+    def _ack(self, p: _Pending, att: _Attempt, seg: framing.Segment) -> list[Message]:
+        """An acknowledgement: never reassembled or de-duplicated; with a key
+        its tag must verify (an ACK names the acknowledged seq itself, so it
+        needs no replay check of its own)."""
+        if not self._for_us(seg.sender, seg.dest):
+            return []
+        out = Message(text=vocab.decode(seg.payload[:1]), tokens=list(seg.payload), valid=True,
+                      start_s=p.chirp_start / SR, end_s=att.end / SR,
+                      confidence=att.confidence, snr_db=self._snr_db(p, att.end), segments=1,
+                      sender=seg.sender,
+                      dest=None if seg.dest == framing.BROADCAST else seg.dest, seq=seg.seq,
+                      corrected=seg.corrected, ack=framing.parse_ack(seg.payload))
+        if self.key is not None:
+            if not seg.authenticated or seg.tag is None or not self.key.verify(
+                    seg.sender, seg.dest, seg.seq, list(seg.payload), seg.tag):
+                self.stats["refused"] += 1
+                out.valid, out.reason = False, "not authenticated" if not seg.authenticated else "bad tag"
+                return [out]
+            out.authenticated = True
+        self.stats["acks"] += 1
+        log.debug("ACK from %d for seq %s", seg.sender, out.ack)
         return [out]
 
     def _authenticate(self, msg: framing.Assembled, out: Message) -> str | None:

@@ -180,7 +180,24 @@ def test_same_transmission_twice_is_one_message():
     assert deliver_all(segs + segs[::-1] + segs, r, t=0.0) == [ids]
     assert len(r) == 0
     assert deliver_all(segs, r, t=5.0) == []
-    assert deliver_all(segs, r, t=10.5) == [ids]   # dedupe window over
+    # past dedupe_s, a copy of the sender's latest message is still a retransmission ...
+    assert deliver_all(segs, r, t=30.0) == []
+    assert deliver_all(segs, r, t=70.5) == [ids]   # ... until retry_s
+
+
+def test_retransmission_of_latest_vs_wrapped_seq():
+    """A stop-and-wait sender repeats only its newest message; an old key
+    heard again after something newer is a new message (the 4-bit seq wrapped)."""
+    stop, go = vocab.encode("<STOP>"), vocab.encode("<GO>")
+    a, b = encode_message(stop, 3, sender=4), encode_message(go, 4, sender=4)
+    r = Reassembler(dedupe_s=10.0, retry_s=60.0)
+    assert deliver_all(a, r, t=0.0) == [stop]
+    assert deliver_all(a, r, t=25.0) == []                    # retry, 25 s later
+    dup = r.add(parse_segment(a[0]), 26.0, report_duplicates=True)
+    assert dup is not None and dup.duplicate and dup.ids == stop and dup.seq == 3
+    assert deliver_all(b, r, t=27.0) == [go]
+    assert deliver_all(a, r, t=40.0) == [stop]                # not the latest any more: new
+    assert deliver_all(a, r, t=45.0) == []                    # and that one is deduped again
 
 
 def test_segments_of_two_messages_never_splice():

@@ -1,0 +1,616 @@
+"""Reliable delivery on a shared air: acknowledgements, retransmission and
+listen-before-talk (the link layer above :mod:`edge_runtime.framing`).
+
+:class:`LinkCore` is the protocol without any I/O: feed it what the
+microphone heard (:meth:`LinkCore.hear`), ask it what to play now
+(:meth:`LinkCore.next_transmission`). Its clock is the microphone stream
+(samples heard), so the live :class:`Link` (threads, PortAudio) and the
+in-process simulation of ``benchmarks/bench_link.py`` run the same rules.
+
+Protocol, per robot:
+
+* **Stop and wait.** One data message is in flight at a time. A reliable
+  send goes out, then waits ``ack_timeout_s`` after its last sample for an
+  acknowledgement from the destination naming its sequence number
+  (:func:`framing.ack_payload`); without one it is sent again, identical
+  (same seq), up to ``retries`` more times. Broadcasts are never acknowledged.
+* **Acknowledging.** Every valid message addressed to this robot is
+  acknowledged, and so is every copy of it that the receiver reports as a
+  duplicate (the first ACK may have been lost); the application sees it once.
+  A receiver de-duplicates a retransmission by (sender, seq, payload)
+  (:class:`framing.Reassembler`), so "acknowledged" implies "delivered".
+* **Listen before talk** (802.11's DCF, in seconds instead of microseconds).
+  The air is busy while this robot's receiver has a detection in progress
+  (a chirp was found), or the short-term energy is ``busy_db`` over the noise
+  floor (:class:`CarrierSense`). A data frame goes at once if the air has been
+  idle for ``difs_s``; otherwise it draws a backoff of 0..CW-1 slots, which
+  counts down only during idle air (after ``difs_s`` of it) and freezes while
+  someone talks. CW doubles on each retry. After each of its own data frames
+  a robot draws a post-backoff, so a busy sender cannot hog the air. An ACK
+  waits only ``sifs_s`` of idle air, so it wins over new traffic.
+* **Yield.** A frame that has been handed to the speaker cannot be recalled;
+  the caller may, in the transmission's lead silence, check :meth:`LinkCore.busy`
+  and abort (the simulation does; see ``Transmission.abortable_s``).
+* A robot ignores its own transmissions (the receiver drops frames whose
+  sender is this robot's id) and does not sense its own voice.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+
+from . import framing
+from .config import AUDIO, FRAME
+from .preamble import ChirpSensor, message_offset
+
+log = logging.getLogger(__name__)
+
+__all__ = ["LinkTiming", "CarrierSense", "Outgoing", "Transmission", "LinkCore",
+           "DeliveryReport", "DeliveryError", "Link", "frame_air_s"]
+
+SR = AUDIO.sample_rate
+HOP = AUDIO.hop
+
+
+def frame_air_s(n_tokens: int) -> float:
+    """Seconds on the air of one segment of ``n_tokens`` (SOS..EOS): lead,
+    chirp, guard, tokens, tail."""
+    return (message_offset() + n_tokens * AUDIO.chip_samples) / SR + FRAME.tail_s
+
+
+@dataclass(frozen=True)
+class LinkTiming:
+    """Timing rules of the link (seconds unless named otherwise)."""
+
+    difs_s: float = 0.4        # idle air before a data frame (longer than a receiver's decode + sifs)
+    sifs_s: float = 0.05       # idle air before an ACK
+    slot_s: float = 0.1        # backoff slot: > sensing latency (3 hops) + audio buffering
+    cw_min: int = 8            # backoff window, slots (first try)
+    cw_max: int = 64
+    ack_margin_s: float = 1.0  # ack wait = decode + sifs + ACK air time + decode + this
+    ack_stale_s: float = 2.0   # an ACK not on the air this long after its message is dropped
+    echo_s: float = 0.3        # after our own transmission: still our voice in the room
+    max_energy_busy_s: float = 4.0  # energy alone holds the air at most this long (noise, not a frame)
+    chirp_hold_s: float = 2.5  # a sensed chirp holds the air until the receiver takes it over, at most this
+
+
+class CarrierSense:
+    """Energy carrier sense on 10 ms hops: busy when the mean power of the
+    last ``window`` hops is ``busy_db`` over the noise floor, the 20th
+    percentile of the last ``floor_s`` of hops that were not our own voice.
+    Energy catches a talker within ~30 ms at moderate SNR; below about 0 dB it
+    cannot, and the receiver's chirp detection (slower) takes over."""
+
+    def __init__(self, busy_db: float = 6.0, floor_s: float = 8.0, window: int = 3) -> None:
+        self.factor = 10.0 ** (busy_db / 10.0)
+        self.window = int(window)
+        self._hist: deque[float] = deque(maxlen=int(floor_s * SR / HOP))
+        self._recent: deque[float] = deque(maxlen=self.window)
+        self._rest = np.zeros(0, np.float32)
+        self._floor = 0.0
+        self._since_floor = 0
+
+    def push(self, x: np.ndarray, own: bool = False) -> list[bool]:
+        """Add samples; returns one busy flag per completed hop."""
+        x = np.concatenate([self._rest, np.asarray(x, np.float32)])
+        k = len(x) // HOP
+        self._rest = x[k * HOP:].copy()
+        if k == 0:
+            return []
+        pw = np.mean(x[: k * HOP].astype(np.float64).reshape(k, HOP) ** 2, axis=1)
+        out = []
+        for p in pw:
+            self._recent.append(float(p))
+            if not own:
+                self._hist.append(float(p))
+                self._since_floor += 1
+            if self._since_floor >= 10 or not self._floor:
+                if self._hist:
+                    self._floor = float(np.percentile(self._hist, 20))
+                self._since_floor = 0
+            cur = sum(self._recent) / len(self._recent)
+            out.append((not own) and cur > max(self._floor * self.factor, 1e-9))
+        return out
+
+
+@dataclass
+class Outgoing:
+    """One message handed to the link. ``state``: queued, on_air, ack_wait,
+    acknowledged, sent (not reliable: played once), failed."""
+
+    ids: list[int]
+    to: int | None
+    reliable: bool
+    audio: np.ndarray
+    seq: int
+    authenticated: bool
+    submitted_s: float
+    state: str = "queued"
+    tries: int = 0
+    first_on_air_s: float | None = None
+    done_s: float | None = None
+    ack_deadline_s: float | None = None
+    done: threading.Event = field(default_factory=threading.Event, repr=False)
+
+    @property
+    def finished(self) -> bool:
+        return self.state in ("acknowledged", "sent", "failed")
+
+    @property
+    def latency_s(self) -> float | None:
+        return None if self.done_s is None else self.done_s - self.submitted_s
+
+    def report(self) -> "DeliveryReport":
+        return DeliveryReport(to=self.to, seq=self.seq, tries=self.tries,
+                              acknowledged=self.state == "acknowledged",
+                              latency_s=self.latency_s, reliable=self.reliable)
+
+
+@dataclass(frozen=True)
+class DeliveryReport:
+    to: int | None
+    seq: int
+    tries: int
+    acknowledged: bool
+    latency_s: float | None    # submit -> acknowledgement (reliable) or end of playback
+    reliable: bool
+
+    def to_dict(self) -> dict:
+        d = {"to": self.to, "seq": self.seq, "tries": self.tries,
+             "acknowledged": self.acknowledged, "reliable": self.reliable,
+             "latency_s": None if self.latency_s is None else round(self.latency_s, 3)}
+        return d
+
+
+class DeliveryError(Exception):
+    """A reliable send that no acknowledgement confirmed."""
+
+    def __init__(self, report: DeliveryReport) -> None:
+        self.report = report
+        super().__init__(f"no acknowledgement from {report.to} after {report.tries} "
+                         f"{'try' if report.tries == 1 else 'tries'}")
+
+
+@dataclass
+class Transmission:
+    """Audio the caller should play now. ``abortable_s``: the lead silence at
+    its start, during which a caller that can still stop playback may check
+    :meth:`LinkCore.busy` and call :meth:`LinkCore.abort` (someone else began)."""
+
+    audio: np.ndarray
+    kind: str                  # "data" or "ack"
+    start_s: float
+    outgoing: Outgoing | None = None
+    abortable_s: float = FRAME.lead_s
+
+    @property
+    def duration_s(self) -> float:
+        return len(self.audio) / SR
+
+    @property
+    def end_s(self) -> float:
+        return self.start_s + self.duration_s
+
+
+@dataclass
+class _AckJob:
+    to: int
+    seq: int
+    authenticated: bool
+    due_s: float               # stale after this
+
+
+class LinkCore:
+    """The protocol (see the module doc) for one robot, without I/O.
+
+    ``tx``: a :class:`edge_runtime.transmitter.Transmitter` whose ``sender``
+    is this robot; ``rx``: a :class:`edge_runtime.receiver.Receiver` with the
+    same ``my_id``. ``ack``: acknowledge messages addressed to us.
+    ``ack_fec``: FEC level of ACK frames (1: the shortest on the air).
+    """
+
+    def __init__(self, tx: Any, rx: Any, *, ack: bool = True, retries: int = 3,
+                 timing: LinkTiming = LinkTiming(), ack_fec: int = 1,
+                 seed: int | None = None) -> None:
+        if rx.my_id is None or int(rx.my_id) != int(tx.sender):
+            raise ValueError(f"the receiver's my_id ({rx.my_id}) must be the transmitter's "
+                             f"sender id ({tx.sender})")
+        if retries < 0:
+            raise ValueError(f"retries must be >= 0, got {retries}")
+        self.tx, self.rx = tx, rx
+        self.my_id = int(tx.sender)
+        self.ack_enabled = bool(ack)
+        self.retries = int(retries)
+        self.t = timing
+        self.ack_fec = int(ack_fec)
+        self.rng = np.random.default_rng(seed)
+        self.sense = CarrierSense()
+        self.chirps = ChirpSensor()
+        self._sensed: list[float] = []     # chirp onsets sensed, not yet detected by the receiver
+        auth = tx.key is not None
+        ack_tokens = len(framing.frame_message(framing.ack_payload(0, auth), 0, sender=0, dest=0,
+                                               level=self.ack_fec,
+                                               tag_fn=(lambda *a: 0) if auth else None).segments[0])
+        self.ack_air_s = frame_air_s(ack_tokens)
+        # receiver decode after the end of a frame: quiet detection + decode
+        decode_s = 0.5
+        self.ack_timeout_s = decode_s + timing.sifs_s + self.ack_air_s + decode_s + timing.ack_margin_s
+        self.queue: deque[Outgoing] = deque()
+        self.acks: deque[_AckJob] = deque()
+        self._ack_audio: dict[tuple[int, int, bool], np.ndarray] = {}
+        self._talk_from = self._talk_until = -1.0   # our own voice (stream seconds)
+        self._idle_since = 0.0
+        self._energy_busy_since: float | None = None
+        self._busy = False
+        self._backoff: int | None = None   # slots left; None: none drawn
+        self._slot_clock = 0.0             # idle time accumulated towards the next slot
+        self.stats = dict(data_tx=0, ack_tx=0, retries=0, acknowledged=0, failed=0,
+                          aborted=0, delivered=0, acks_heard=0)
+
+    # ------------------------------------------------------------------ clock
+    @property
+    def now(self) -> float:
+        return float(self.rx.time_s)
+
+    # ------------------------------------------------------------------ API
+    def submit(self, ids: Sequence[int], to: int | None = None, reliable: bool = False) -> Outgoing:
+        """Queue a message (payload ids). Synthesis happens here, once: every
+        retransmission is the same audio with the same sequence number."""
+        if reliable and to is None:
+            raise ValueError("a reliable send needs a destination (broadcasts are never acknowledged)")
+        audio = self.tx.synthesize_ids(list(ids), to=to)
+        out = Outgoing(ids=[int(i) for i in ids], to=to, reliable=bool(reliable), audio=audio,
+                       seq=int(self.tx.last_seq), authenticated=self.tx.key is not None,
+                       submitted_s=self.now)
+        self.queue.append(out)
+        return out
+
+    def busy(self) -> bool:
+        """Is someone else on the air (as of the last sample heard)?"""
+        return self._busy
+
+    def hear(self, chunk: np.ndarray) -> list[Any]:
+        """Feed microphone samples (16 kHz, mono). Returns the data messages
+        delivered to the application (valid, for us or broadcast, once each);
+        handles ACKs and schedules our own."""
+        chunk = np.asarray(chunk, np.float32).reshape(-1)
+        t0 = self.now
+        own = self._own(t0)
+        flags = self.sense.push(chunk, own=own)
+        onset, _ = self.chirps.push(chunk)
+        if onset and not own:
+            self._sensed.append(t0)
+        msgs = self.rx.feed(chunk)
+        delivered = self._handle(msgs)
+        self._update_air(t0, flags)
+        return delivered
+
+    def next_transmission(self) -> Transmission | None:
+        """What to play now, if the rules allow anything: an ACK first, else
+        the head of the queue (first try, or a retry whose ACK wait ran out)."""
+        now = self.now
+        self._expire(now)
+        if now < self._talk_until:
+            return None
+        idle = 0.0 if self._busy else now - self._idle_since
+        while self.acks and self.acks[0].due_s < now:
+            job = self.acks.popleft()
+            log.debug("ACK to %d for seq %d dropped (stale)", job.to, job.seq)
+        if self.acks and idle >= self.t.sifs_s:
+            job = self.acks.popleft()
+            return self._start(Transmission(self._ack_wav(job), "ack", now))
+        head = self._head()
+        if head is None or self._busy:
+            return None
+        if head.state == "ack_wait":
+            return None
+        if self._backoff is None and head.tries == 0 and idle >= self.t.difs_s:
+            return self._start_data(head, now)
+        if self._backoff is None:
+            self._draw_backoff(head.tries)
+        if self._backoff == 0 and idle >= self.t.difs_s:
+            self._backoff = None
+            return self._start_data(head, now)
+        return None
+
+    def abort(self, tr: Transmission) -> None:
+        """The caller stopped ``tr`` in its lead silence (nothing was heard of
+        it): it will be tried again after a backoff."""
+        self.stats["aborted"] += 1
+        self._talk_from = self._talk_until = -1.0
+        if tr.kind == "ack":
+            return
+        out = tr.outgoing
+        assert out is not None
+        out.tries -= 1
+        out.state = "queued"
+        out.ack_deadline_s = None
+        self.stats["data_tx"] -= 1
+        self._draw_backoff(out.tries + 1)
+
+    def pending(self) -> bool:
+        """Anything still to send or to wait for?"""
+        return bool(self.queue or self.acks)
+
+    # ------------------------------------------------------------------ internals
+    def _head(self) -> Outgoing | None:
+        while self.queue and self.queue[0].finished:
+            self.queue.popleft()
+        return self.queue[0] if self.queue else None
+
+    def _draw_backoff(self, tries: int) -> None:
+        cw = min(self.t.cw_max, self.t.cw_min << max(0, int(tries)))
+        self._backoff = int(self.rng.integers(0, cw))
+        self._slot_clock = 0.0
+
+    def _own(self, t: float) -> bool:
+        """Is what the microphone hears at ``t`` our own voice? Not in a
+        transmission's lead silence: that is when we can still yield."""
+        return self._talk_from <= t < self._talk_until + self.t.echo_s
+
+    def _start(self, tr: Transmission) -> Transmission:
+        self._talk_from = tr.start_s + tr.abortable_s
+        self._talk_until = tr.end_s
+        self.stats["ack_tx" if tr.kind == "ack" else "data_tx"] += 1
+        return tr
+
+    def _start_data(self, out: Outgoing, now: float) -> Transmission:
+        out.tries += 1
+        if out.tries > 1:
+            self.stats["retries"] += 1
+        out.state = "on_air"
+        if out.first_on_air_s is None:
+            out.first_on_air_s = now
+        tr = Transmission(out.audio, "data", now, outgoing=out)
+        end = tr.end_s
+        if out.reliable:
+            out.ack_deadline_s = end + self.ack_timeout_s
+        else:
+            out.ack_deadline_s = end
+        # post-backoff: the next frame of ours waits its turn behind others
+        self._draw_backoff(0)
+        log.debug("data seq %d to %s, try %d, %.2f s", out.seq, out.to, out.tries, tr.duration_s)
+        return self._start(tr)
+
+    def _expire(self, now: float) -> None:
+        head = self._head()
+        if head is None or head.ack_deadline_s is None or now < head.ack_deadline_s:
+            if head is not None and head.state == "on_air" and now >= self._talk_until:
+                head.state = "ack_wait" if head.reliable else head.state
+            return
+        if not head.reliable:
+            self._finish(head, "sent", now)
+        elif head.tries > self.retries:
+            self._finish(head, "failed", now)
+            self.stats["failed"] += 1
+            log.info("no acknowledgement from %d for seq %d after %d tries", head.to, head.seq,
+                     head.tries)
+        else:
+            head.state = "queued"
+            head.ack_deadline_s = None
+            self._draw_backoff(head.tries)
+
+    def _finish(self, out: Outgoing, state: str, now: float) -> None:
+        out.state = state
+        out.done_s = now
+        out.done.set()
+
+    def _ack_wav(self, job: _AckJob) -> np.ndarray:
+        key = (job.to, job.seq, job.authenticated)
+        wav = self._ack_audio.get(key)
+        if wav is None:
+            fec, self.tx.fec = self.tx.fec, self.ack_fec
+            try:
+                wav = self.tx.synthesize_ids(framing.ack_payload(job.seq, job.authenticated),
+                                             to=job.to, seq=0)
+            finally:
+                self.tx.fec = fec
+            if len(self._ack_audio) > 32:
+                self._ack_audio.clear()
+            self._ack_audio[key] = wav
+        return wav
+
+    def _handle(self, msgs: list[Any]) -> list[Any]:
+        delivered = []
+        now = self.now
+        for m in msgs:
+            if m.ack is not None:
+                if m.valid and m.dest == self.my_id:
+                    self.stats["acks_heard"] += 1
+                    self._on_ack(m.sender, m.ack, now)
+                continue
+            to_us = m.dest == self.my_id
+            if m.valid:
+                delivered.append(m)
+                self.stats["delivered"] += 1
+            if to_us and self.ack_enabled and (m.valid or m.reason in ("duplicate", "replay")):
+                auth = self.tx.key is not None   # with a key only verified messages get here
+                if not any(j.to == m.sender and j.seq == m.seq for j in self.acks):
+                    self.acks.append(_AckJob(m.sender, int(m.seq), auth, now + self.t.ack_stale_s))
+        return delivered
+
+    def _on_ack(self, sender: int, seq: int, now: float) -> None:
+        head = self._head()
+        if head is None or not head.reliable or head.to != sender or head.tries == 0:
+            return
+        mod = framing.AUTH_SEQ_MOD if head.authenticated else framing.SEQ_MOD
+        if seq % mod != head.seq % mod:
+            return
+        self.stats["acknowledged"] += 1
+        self._finish(head, "acknowledged", now)
+        log.debug("seq %d acknowledged by %d after %d tries", head.seq, sender, head.tries)
+
+    def _update_air(self, t0: float, flags: list[bool]) -> None:
+        """Advance the idle/busy state and the backoff over the hops just heard."""
+        pending = self.rx.pending > 0 and not self._own(t0)
+        # a sensed onset holds the air until the receiver has its detection
+        # (then ``pending`` speaks for it) or chirp_hold_s has passed
+        now = self.now
+        det = self.rx.recent_chirps
+        self._sensed = [tc for tc in self._sensed if now - tc < self.t.chirp_hold_s
+                        and not any(abs(d - tc) < 0.3 for d in det)]
+        pending = pending or bool(self._sensed)
+        hop_s = HOP / SR
+        for i, eb in enumerate(flags):
+            t = t0 + (i + 1) * hop_s
+            if eb:
+                if self._energy_busy_since is None:
+                    self._energy_busy_since = t
+                if t - self._energy_busy_since > self.t.max_energy_busy_s:
+                    eb = False              # a noise that never stops is not a talker
+            else:
+                self._energy_busy_since = None
+            busy = eb or pending
+            if busy:
+                if not self._busy:
+                    self._slot_clock = 0.0
+                self._busy = True
+                continue
+            if self._busy:
+                self._busy = False
+                self._idle_since = t
+            if self._backoff and t - self._idle_since >= self.t.difs_s:
+                self._slot_clock += hop_s
+                if self._slot_clock >= self.t.slot_s - 1e-9:
+                    self._slot_clock = 0.0
+                    self._backoff -= 1
+        if not flags and pending and not self._busy:
+            self._busy = True
+
+
+# ---------------------------------------------------------------------------- live
+class Link:
+    """A robot's two-way link on real audio devices.
+
+        link = Link(id=1, mic="monitor", speaker="sink")
+        report = link.send("<GOTO> bay 3", to=2, reliable=True)   # DeliveryReport, or DeliveryError
+        for msg in link.messages():                               # Receiver.Message, once each
+            ...
+
+    ``mic``/``speaker``: device name substrings or indices (None: default).
+    ``ack``: acknowledge messages addressed to us (default True). A capture
+    thread feeds the microphone to :class:`LinkCore`; a player thread plays
+    what it asks for, checking the air in each transmission's lead silence.
+    """
+
+    CHUNK_S = 0.02
+
+    def __init__(self, id: int, mic: str | int | None = None, speaker: str | int | None = None, *,
+                 models: str | None = None, key: Any = None, fec: int = framing.DEFAULT_LEVEL,
+                 ack: bool = True, retries: int = 3, accept_from: Sequence[int] | None = None,
+                 timing: LinkTiming = LinkTiming(), bundle: Any = None, seq_store: Any = None,
+                 replay_state: str | None = None, volume: float = 1.0) -> None:
+        from . import audio_io
+        from .inference import ModelBundle
+        from .receiver import Receiver
+        from .transmitter import Transmitter
+
+        self._audio_io = audio_io
+        bundle = bundle if bundle is not None else ModelBundle.load(models)
+        tx = Transmitter(bundle=bundle, sender=id, fec=fec, key=key, seq_store=seq_store)
+        rx = Receiver(bundle=bundle, my_id=id, accept_from=accept_from, key=key,
+                      replay_state=replay_state)
+        self.core = LinkCore(tx, rx, ack=ack, retries=retries, timing=timing)
+        self.volume = float(volume)
+        self._mic = audio_io.find_device(mic, kind="input") if mic is not None else None
+        self._spk = audio_io.find_device(speaker, kind="output") if speaker is not None else None
+        self._lock = threading.Condition()
+        self._inbox: deque[Any] = deque()
+        self._stop = threading.Event()
+        self._ring = audio_io.RingBuffer(int(10 * SR))
+        self._stream = audio_io.open_input_stream(self._mic, SR, blocksize=int(self.CHUNK_S * SR),
+                                                  ring=self._ring)
+        self._stream.start()
+        self._to_play: deque[Transmission] = deque()
+        self._threads = [threading.Thread(target=self._capture, name="artoo-link-rx", daemon=True),
+                         threading.Thread(target=self._player, name="artoo-link-tx", daemon=True)]
+        for th in self._threads:
+            th.start()
+
+    # -- public ---------------------------------------------------------------
+    def send(self, text: str, to: int | None = None, reliable: bool = False,
+             timeout: float | None = None) -> DeliveryReport:
+        """Send ``text``; with ``reliable`` wait for the acknowledgement.
+        Raises :class:`DeliveryError` when none came after every retry."""
+        from .transmitter import Transmitter
+
+        ids = Transmitter.encode(text)
+        with self._lock:
+            out = self.core.submit(ids, to=to, reliable=reliable)
+            self._lock.notify_all()
+        if not out.done.wait(timeout):
+            raise TimeoutError(f"send to {to} still in progress after {timeout} s")
+        rep = out.report()
+        if reliable and not rep.acknowledged:
+            raise DeliveryError(rep)
+        return rep
+
+    def messages(self, timeout: float | None = None) -> Iterator[Any]:
+        """Received messages (valid, for us or broadcast), each once, until
+        :meth:`close` (or ``timeout`` seconds without one)."""
+        while not self._stop.is_set():
+            with self._lock:
+                if not self._inbox:
+                    self._lock.wait(timeout if timeout is not None else 0.2)
+                    if not self._inbox:
+                        if timeout is not None:
+                            return
+                        continue
+                m = self._inbox.popleft()
+            yield m
+
+    def close(self) -> None:
+        self._stop.set()
+        with self._lock:
+            self._lock.notify_all()
+        for th in self._threads:
+            th.join(timeout=2.0)
+        try:
+            self._stream.stop()
+            self._stream.close()
+        except Exception:  # noqa: BLE001 - PortAudio on the way out
+            pass
+
+    def __enter__(self) -> "Link":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- threads --------------------------------------------------------------
+    def _capture(self) -> None:
+        step = int(self.CHUNK_S * SR)
+        while not self._stop.is_set():
+            self._ring.wait(step, timeout=0.2)
+            chunk = self._ring.read_available()
+            if not chunk.size:
+                continue
+            with self._lock:
+                got = self.core.hear(chunk)
+                tr = self.core.next_transmission()
+                if tr is not None:
+                    self._to_play.append(tr)
+                if got:
+                    self._inbox.extend(got)
+                self._lock.notify_all()
+
+    def _player(self) -> None:
+        while not self._stop.is_set():
+            with self._lock:
+                while not self._to_play and not self._stop.is_set():
+                    self._lock.wait(0.2)
+                if self._stop.is_set():
+                    return
+                tr = self._to_play.popleft()
+            try:
+                self._audio_io.play(tr.audio * np.float32(self.volume), device=self._spk,
+                                    sample_rate=SR)
+            except Exception as e:  # noqa: BLE001 - a failed playback is a lost frame, retried
+                log.warning("playback failed: %s", e)
