@@ -107,7 +107,7 @@ class Robot:
 
 def make_robot(rid: int, bundle: Any, plan: list, reliable: bool, seed: int,
                timing: LinkTiming) -> Robot:
-    tx = Transmitter(bundle=bundle, sender=rid, seq_store=SeqStore(persist=False))
+    tx = Transmitter(bundle=bundle, sender=rid, seq_store=SeqStore(persist=False, start=100 * rid))
     rx = Receiver(bundle=bundle, my_id=rid)
     core = LinkCore(tx, rx, ack=reliable, retries=3 if reliable else 0, timing=timing,
                     seed=seed * 1000 + rid)
@@ -140,11 +140,11 @@ def simulate(robots: list[Robot], air: Air, max_s: float, progress: bool = True)
             # yield: our transmission is still in its lead silence and someone began
             lc = r.lead_check
             if lc is not None:
-                if t >= lc.start + LEAD - STEP:
-                    r.lead_check = None
-                elif r.core.busy():
+                if r.core.busy():           # the next chunk is still lead silence: stop
                     lc.aborted = True
                     r.core.abort(lc.tr)
+                    r.lead_check = None
+                elif t + STEP >= lc.start + LEAD:
                     r.lead_check = None
             if r.current is None or r.current.finished:
                 if r.current is not None:

@@ -6,6 +6,18 @@
     artoo-tx --out m.wav "<STOP> go"      write 16 kHz PCM16 instead of playing
     artoo-tx --id 1 --to 2 "<GOTO> bay 3" from robot 1 to robot 2 (default: broadcast)
     artoo-tx --fec 3 "<STOP>"             strongest error correction (slower on the air)
+    artoo-tx --id 1 --to 2 --reliable --device sink --listen monitor "<GOTO> bay 3"
+                                          wait for robot 2's acknowledgement, retry up to
+                                          --retries times; exit 3 if none came
+
+Reliable sends (edge_runtime/link.py): the message goes out when the air
+(heard on --listen) is free, then robot 2 must acknowledge its sequence
+number within a few seconds (artoo-rx --id 2 --ack-device ...); without an
+ACK it is sent again, identical, with a growing random backoff. --listen
+without --reliable only listens before talking. With --json a status line
+per message goes to stdout: {"text", "to", "seq", "tries", "acknowledged",
+"latency_s", "reliable"}. Broadcasts are never acknowledged: --reliable
+needs --to.
 
 Every message gets a new sequence number from a small state file per sender
 id ($ARTOO_STATE_DIR, else ~/.local/state/artoo), so sending the same text
@@ -15,8 +27,9 @@ twice delivers it twice. FEC levels: 1 light (shortest), 2 default, 3 strong
 Text rule: `<CMD>` tokens (e.g. <STOP>, <LEFT>) are matched case-insensitively,
 letters are case-folded, accents are stripped (é -> e), whitespace runs become
 one space; any other character outside the vocabulary is an error that names
-it. Exit status: 0 sent, 2 bad usage or input (nothing is sent when a
-command-line message is bad; with `-` a bad line is reported and skipped).
+it. Exit status: 0 sent (with --reliable: acknowledged), 2 bad usage or
+input (nothing is sent when a command-line message is bad; with `-` a bad
+line is reported and skipped), 3 a reliable message was never acknowledged.
 """
 from __future__ import annotations
 
@@ -58,6 +71,16 @@ def build_parser() -> ArgumentParser:
                    help="destination robot id 0..62 (default: broadcast to all)")
     p.add_argument("--fec", type=int, choices=framing.LEVELS, default=framing.DEFAULT_LEVEL,
                    help=f"error-correction level: 1 light, 2 default, 3 strong (default {framing.DEFAULT_LEVEL})")
+    p.add_argument("--reliable", action="store_true",
+                   help="wait for the destination's acknowledgement and retransmit (needs --to "
+                        "and --listen)")
+    p.add_argument("--listen", metavar="NAME",
+                   help="input device to listen on (listen-before-talk, acknowledgements): "
+                        "substring of its name, or its index")
+    p.add_argument("--retries", type=int, default=3, metavar="N",
+                   help="retransmissions after the first try, with --reliable (default 3)")
+    p.add_argument("--json", action="store_true",
+                   help="with --listen: one JSON status line per message on stdout")
     add_link_args(p)
     p.add_argument("--gl-iters", type=int, default=AUDIO.gl_iters, metavar="N",
                    help=f"Griffin-Lim iterations (default {AUDIO.gl_iters})")
@@ -110,6 +133,14 @@ def _main(argv: list[str] | None) -> int:
         p.error("'-' (standard input) may be given only once")
     if a.gl_iters < 1 or a.threads < 1:
         p.error("--gl-iters and --threads must be >= 1")
+    if a.reliable and a.to is None:
+        p.error("--reliable needs --to (broadcasts are never acknowledged)")
+    if a.reliable and a.listen is None:
+        p.error("--reliable needs --listen MIC (to hear the acknowledgement)")
+    if a.listen is not None and a.out is not None:
+        p.error("--listen and --out exclude each other")
+    if not 0 <= a.retries <= 20:
+        p.error("--retries must be 0..20")
     # Check every command-line message before sending anything.
     for i, t in enumerate(a.text):
         if t != "-":
@@ -124,6 +155,8 @@ def _main(argv: list[str] | None) -> int:
     from .transmitter import Transmitter
 
     key = load_key(a.key)
+    if a.listen is not None:
+        return _send_listening(a, key)
     tx = Transmitter(bundle=load_bundle(a.models, a.threads), gl_iters=a.gl_iters,
                      sender=0 if a.id is None else a.id, fec=a.fec, key=key)
     sr = tx.sample_rate
@@ -161,6 +194,46 @@ def _main(argv: list[str] | None) -> int:
     elif sent == 0 and bad == 0:
         raise CliError("no message on standard input")
     return 2 if bad else 0
+
+
+EXIT_NO_ACK = 3
+
+
+def _send_listening(a: argparse.Namespace, key) -> int:
+    """--listen: every message through the link (listen-before-talk, ACKs)."""
+    import json
+
+    from .link import DeliveryError, Link
+
+    audio_io.find_device(a.listen, kind="input")          # unknown device: exit 2
+    link = Link(0 if a.id is None else a.id, mic=a.listen, speaker=a.device, key=key,
+                fec=a.fec, retries=a.retries, bundle=load_bundle(a.models, a.threads),
+                volume=a.volume, ack=False)
+    failed = bad = sent = 0
+    try:
+        for label, text in _messages(a.text):
+            try:
+                _encode(text, a.fec)
+            except CliError as e:
+                print(f"{PROG}: error: {label}: {one_line(e)}", file=sys.stderr)
+                bad += 1
+                continue
+            try:
+                rep = link.send(text, to=a.to, reliable=a.reliable)
+            except DeliveryError as e:
+                rep = e.report
+                failed += 1
+                print(f"{PROG}: {label}: {e}", file=sys.stderr)
+            sent += 1
+            log.info("%s: seq %d, %d tries, acknowledged %s, %.2f s", label, rep.seq, rep.tries,
+                     rep.acknowledged, rep.latency_s or 0.0)
+            if a.json:
+                print(json.dumps({"text": text, **rep.to_dict()}), flush=True)
+    finally:
+        link.close()
+    if sent == 0 and bad == 0:
+        raise CliError("no message on standard input")
+    return EXIT_NO_ACK if failed else 2 if bad else 0
 
 
 def main(argv: list[str] | None = None) -> int:

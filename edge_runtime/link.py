@@ -53,7 +53,7 @@ from .preamble import ChirpSensor, message_offset
 log = logging.getLogger(__name__)
 
 __all__ = ["LinkTiming", "CarrierSense", "Outgoing", "Transmission", "LinkCore",
-           "DeliveryReport", "DeliveryError", "Link", "frame_air_s"]
+           "DeliveryReport", "DeliveryError", "Speaker", "Link", "frame_air_s"]
 
 SR = AUDIO.sample_rate
 HOP = AUDIO.hop
@@ -72,8 +72,8 @@ class LinkTiming:
     difs_s: float = 0.4        # idle air before a data frame (longer than a receiver's decode + sifs)
     sifs_s: float = 0.05       # idle air before an ACK
     slot_s: float = 0.1        # backoff slot: > sensing latency (3 hops) + audio buffering
-    cw_min: int = 8            # backoff window, slots (first try)
-    cw_max: int = 64
+    cw_min: int = 16           # backoff window, slots (first try; two contenders collide only in the same slot)
+    cw_max: int = 32           # CW grows 1.5x per retry up to this: most losses are noise, not collisions
     ack_margin_s: float = 1.0  # ack wait = decode + sifs + ACK air time + decode + this
     ack_stale_s: float = 2.0   # an ACK not on the air this long after its message is dropped
     echo_s: float = 0.3        # after our own transmission: still our voice in the room
@@ -213,11 +213,12 @@ class LinkCore:
     ``tx``: a :class:`edge_runtime.transmitter.Transmitter` whose ``sender``
     is this robot; ``rx``: a :class:`edge_runtime.receiver.Receiver` with the
     same ``my_id``. ``ack``: acknowledge messages addressed to us.
-    ``ack_fec``: FEC level of ACK frames (1: the shortest on the air).
+    ``ack_fec``: FEC level of ACK frames (default 2: at -7 dB mixed noise an ACK
+    gets through 50% of the time at level 1, 67% at 2, 77% at 3).
     """
 
     def __init__(self, tx: Any, rx: Any, *, ack: bool = True, retries: int = 3,
-                 timing: LinkTiming = LinkTiming(), ack_fec: int = 1,
+                 timing: LinkTiming = LinkTiming(), ack_fec: int = framing.DEFAULT_LEVEL,
                  seed: int | None = None) -> None:
         if rx.my_id is None or int(rx.my_id) != int(tx.sender):
             raise ValueError(f"the receiver's my_id ({rx.my_id}) must be the transmitter's "
@@ -242,13 +243,16 @@ class LinkCore:
         # receiver decode after the end of a frame: quiet detection + decode
         decode_s = 0.5
         self.ack_timeout_s = decode_s + timing.sifs_s + self.ack_air_s + decode_s + timing.ack_margin_s
+        self._max_frame_s = frame_air_s(framing.MAX_SEGMENT_TOKENS) - FRAME.lead_s
         self.queue: deque[Outgoing] = deque()
+        self.heard: list[Any] = []
         self.acks: deque[_AckJob] = deque()
         self._ack_audio: dict[tuple[int, int, bool], np.ndarray] = {}
         self._talk_from = self._talk_until = -1.0   # our own voice (stream seconds)
         self._idle_since = 0.0
         self._energy_busy_since: float | None = None
         self._busy = False
+        self._frame_until = -1.0           # a frame we decoded early is on the air until then
         self._backoff: int | None = None   # slots left; None: none drawn
         self._slot_clock = 0.0             # idle time accumulated towards the next slot
         self.stats = dict(data_tx=0, ack_tx=0, retries=0, acknowledged=0, failed=0,
@@ -273,7 +277,7 @@ class LinkCore:
         return out
 
     def busy(self) -> bool:
-        """Is someone else on the air (as of the last sample heard)?"""
+        """Is the air busy (someone else, or our own voice once past its lead silence)?"""
         return self._busy
 
     def hear(self, chunk: np.ndarray) -> list[Any]:
@@ -288,6 +292,7 @@ class LinkCore:
         if onset and not own:
             self._sensed.append(t0)
         msgs = self.rx.feed(chunk)
+        self.heard = msgs                  # everything the receiver reported (for printing)
         delivered = self._handle(msgs)
         self._update_air(t0, flags)
         return delivered
@@ -333,7 +338,7 @@ class LinkCore:
         out.state = "queued"
         out.ack_deadline_s = None
         self.stats["data_tx"] -= 1
-        self._draw_backoff(out.tries + 1)
+        self._draw_backoff(out.tries)
 
     def pending(self) -> bool:
         """Anything still to send or to wait for?"""
@@ -346,7 +351,7 @@ class LinkCore:
         return self.queue[0] if self.queue else None
 
     def _draw_backoff(self, tries: int) -> None:
-        cw = min(self.t.cw_max, self.t.cw_min << max(0, int(tries)))
+        cw = min(self.t.cw_max, int(round(self.t.cw_min * 1.5 ** max(0, int(tries)))))
         self._backoff = int(self.rng.integers(0, cw))
         self._slot_clock = 0.0
 
@@ -421,6 +426,8 @@ class LinkCore:
         delivered = []
         now = self.now
         for m in msgs:
+            # decoded before its tail had passed: the frame holds the air until it ends
+            self._frame_until = max(self._frame_until, float(m.end_s) + FRAME.tail_s)
             if m.ack is not None:
                 if m.valid and m.dest == self.my_id:
                     self.stats["acks_heard"] += 1
@@ -449,7 +456,10 @@ class LinkCore:
 
     def _update_air(self, t0: float, flags: list[bool]) -> None:
         """Advance the idle/busy state and the backoff over the hops just heard."""
-        pending = self.rx.pending > 0 and not self._own(t0)
+        # a detection in progress holds the air for at most the longest frame
+        # after its chirp (the receiver keeps a failed one longer, for itself)
+        pending = not self._own(t0) and any(
+            self.now - c < self._max_frame_s for c in self.rx.pending_chirps)
         # a sensed onset holds the air until the receiver has its detection
         # (then ``pending`` speaks for it) or chirp_hold_s has passed
         now = self.now
@@ -467,7 +477,8 @@ class LinkCore:
                     eb = False              # a noise that never stops is not a talker
             else:
                 self._energy_busy_since = None
-            busy = eb or pending
+            # our own voice is on the air too: no idle time (and no slots) during it
+            busy = eb or pending or t < self._frame_until or self._own(t)
             if busy:
                 if not self._busy:
                     self._slot_clock = 0.0
@@ -486,6 +497,61 @@ class LinkCore:
 
 
 # ---------------------------------------------------------------------------- live
+class Speaker:
+    """Plays the link's transmissions, in order, on one output device, from a
+    thread of its own (playback blocks; the microphone must keep flowing)."""
+
+    def __init__(self, device: int | str | None = None, volume: float = 1.0,
+                 play: Any = None) -> None:
+        if play is None:
+            from .audio_io import play
+        self._play = play
+        self.device, self.volume = device, float(volume)
+        self._q: deque[Transmission] = deque()
+        self._cv = threading.Condition()
+        self._stop = False
+        self.played = 0
+        self._th = threading.Thread(target=self._run, name="artoo-speaker", daemon=True)
+        self._th.start()
+
+    def put(self, tr: Transmission) -> None:
+        with self._cv:
+            self._q.append(tr)
+            self._cv.notify_all()
+
+    def idle(self) -> bool:
+        with self._cv:
+            return not self._q and not getattr(self, "_busy", False)
+
+    def close(self, wait_s: float = 10.0) -> None:
+        """Play what is queued (up to ``wait_s``), then stop."""
+        deadline = time.monotonic() + wait_s
+        while not self.idle() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        with self._cv:
+            self._stop = True
+            self._cv.notify_all()
+        self._th.join(timeout=1.0)
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while not self._q and not self._stop:
+                    self._cv.wait(0.2)
+                if self._stop:
+                    return
+                tr = self._q.popleft()
+                self._busy = True
+            try:
+                self._play(tr.audio * np.float32(self.volume), device=self.device, sample_rate=SR)
+                self.played += 1
+            except Exception as e:  # noqa: BLE001 - a lost frame: the link retries it
+                log.warning("playback failed: %s", e)
+            finally:
+                with self._cv:
+                    self._busy = False
+
+
 class Link:
     """A robot's two-way link on real audio devices.
 
@@ -496,8 +562,8 @@ class Link:
 
     ``mic``/``speaker``: device name substrings or indices (None: default).
     ``ack``: acknowledge messages addressed to us (default True). A capture
-    thread feeds the microphone to :class:`LinkCore`; a player thread plays
-    what it asks for, checking the air in each transmission's lead silence.
+    thread feeds the microphone to :class:`LinkCore` in 20 ms steps and hands
+    what it asks for to a :class:`Speaker`.
     """
 
     CHUNK_S = 0.02
@@ -508,43 +574,41 @@ class Link:
                  timing: LinkTiming = LinkTiming(), bundle: Any = None, seq_store: Any = None,
                  replay_state: str | None = None, volume: float = 1.0) -> None:
         from . import audio_io
-        from .inference import ModelBundle
         from .receiver import Receiver
         from .transmitter import Transmitter
 
-        self._audio_io = audio_io
-        bundle = bundle if bundle is not None else ModelBundle.load(models)
+        if bundle is None:
+            from .inference import ModelBundle
+
+            bundle = ModelBundle.load(models)
+        mic_idx = audio_io.find_device(mic, kind="input") if mic is not None else None
+        spk_idx = audio_io.find_device(speaker, kind="output") if speaker is not None else None
         tx = Transmitter(bundle=bundle, sender=id, fec=fec, key=key, seq_store=seq_store)
         rx = Receiver(bundle=bundle, my_id=id, accept_from=accept_from, key=key,
                       replay_state=replay_state)
         self.core = LinkCore(tx, rx, ack=ack, retries=retries, timing=timing)
-        self.volume = float(volume)
-        self._mic = audio_io.find_device(mic, kind="input") if mic is not None else None
-        self._spk = audio_io.find_device(speaker, kind="output") if speaker is not None else None
+        self.speaker = Speaker(spk_idx, volume)
         self._lock = threading.Condition()
         self._inbox: deque[Any] = deque()
         self._stop = threading.Event()
         self._ring = audio_io.RingBuffer(int(10 * SR))
-        self._stream = audio_io.open_input_stream(self._mic, SR, blocksize=int(self.CHUNK_S * SR),
+        self._stream = audio_io.open_input_stream(mic_idx, SR, blocksize=int(self.CHUNK_S * SR),
                                                   ring=self._ring)
         self._stream.start()
-        self._to_play: deque[Transmission] = deque()
-        self._threads = [threading.Thread(target=self._capture, name="artoo-link-rx", daemon=True),
-                         threading.Thread(target=self._player, name="artoo-link-tx", daemon=True)]
-        for th in self._threads:
-            th.start()
+        self._th = threading.Thread(target=self._capture, name="artoo-link-rx", daemon=True)
+        self._th.start()
 
     # -- public ---------------------------------------------------------------
     def send(self, text: str, to: int | None = None, reliable: bool = False,
              timeout: float | None = None) -> DeliveryReport:
-        """Send ``text``; with ``reliable`` wait for the acknowledgement.
-        Raises :class:`DeliveryError` when none came after every retry."""
+        """Send ``text`` (listen-before-talk); with ``reliable`` wait for the
+        acknowledgement. Raises :class:`DeliveryError` when none came after
+        every retry, ValueError for a reliable broadcast or a bad text."""
         from .transmitter import Transmitter
 
         ids = Transmitter.encode(text)
         with self._lock:
             out = self.core.submit(ids, to=to, reliable=reliable)
-            self._lock.notify_all()
         if not out.done.wait(timeout):
             raise TimeoutError(f"send to {to} still in progress after {timeout} s")
         rep = out.report()
@@ -554,7 +618,7 @@ class Link:
 
     def messages(self, timeout: float | None = None) -> Iterator[Any]:
         """Received messages (valid, for us or broadcast), each once, until
-        :meth:`close` (or ``timeout`` seconds without one)."""
+        :meth:`close`, or until ``timeout`` seconds pass without one."""
         while not self._stop.is_set():
             with self._lock:
                 if not self._inbox:
@@ -570,8 +634,8 @@ class Link:
         self._stop.set()
         with self._lock:
             self._lock.notify_all()
-        for th in self._threads:
-            th.join(timeout=2.0)
+        self._th.join(timeout=2.0)
+        self.speaker.close(wait_s=0.0)
         try:
             self._stream.stop()
             self._stream.close()
@@ -584,7 +648,7 @@ class Link:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    # -- threads --------------------------------------------------------------
+    # -- thread ---------------------------------------------------------------
     def _capture(self) -> None:
         step = int(self.CHUNK_S * SR)
         while not self._stop.is_set():
@@ -595,22 +659,8 @@ class Link:
             with self._lock:
                 got = self.core.hear(chunk)
                 tr = self.core.next_transmission()
-                if tr is not None:
-                    self._to_play.append(tr)
                 if got:
                     self._inbox.extend(got)
                 self._lock.notify_all()
-
-    def _player(self) -> None:
-        while not self._stop.is_set():
-            with self._lock:
-                while not self._to_play and not self._stop.is_set():
-                    self._lock.wait(0.2)
-                if self._stop.is_set():
-                    return
-                tr = self._to_play.popleft()
-            try:
-                self._audio_io.play(tr.audio * np.float32(self.volume), device=self._spk,
-                                    sample_rate=SR)
-            except Exception as e:  # noqa: BLE001 - a failed playback is a lost frame, retried
-                log.warning("playback failed: %s", e)
+            if tr is not None:
+                self.speaker.put(tr)

@@ -342,6 +342,11 @@ class Receiver:
         return len(self._pending)
 
     @property
+    def pending_chirps(self) -> list[float]:
+        """Chirp starts (stream seconds) of the detections still being decoded."""
+        return [p.chirp_start / SR for p in self._pending]
+
+    @property
     def buffered_samples(self) -> int:
         return len(self._buf)
 
