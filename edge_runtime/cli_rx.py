@@ -7,6 +7,9 @@
     artoo-rx --id 2 --accept-from 1,5     only messages to robot 2 (or broadcast) from 1 or 5
     artoo-rx --key /etc/artoo/key         refuse unsigned, forged and replayed messages
     artoo-rx --input rec.wav              decode a recording (any rate/channels)
+    artoo-rx --id 2 --device monitor --ack-device sink
+                                          acknowledge every message addressed to robot 2
+                                          (artoo-tx --reliable waits for it)
     artoo-rx --exec /usr/local/bin/robot-command
                                           run a command per valid message, the
                                           message JSON on its standard input
@@ -80,6 +83,9 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--exec", metavar="CMD", dest="exec_cmd",
                    help="shell command run for every valid message, message JSON on stdin")
     add_link_args(p)
+    p.add_argument("--ack-device", metavar="NAME",
+                   help="acknowledge messages addressed to --id on this output device "
+                        "(listen-before-talk; substring of its name, or its index)")
     p.add_argument("--accept-from", type=id_list("--accept-from"), default=None, metavar="IDS",
                    help="only deliver messages from these sender ids (comma-separated)")
     p.add_argument("--input-gain", type=parse_gain, default=1.0, metavar="GAIN",
@@ -100,6 +106,9 @@ class Output:
 
     def emit(self, msgs: list) -> None:
         for m in msgs:
+            if getattr(m, "ack", None) is not None:
+                log.info("ACK from %s for seq %s", m.sender, m.ack)   # link control, not a message
+                continue
             if m.valid:
                 log.info("message from %s seq %s: %r (%.2f-%.2f s, confidence %.2f, SNR %s dB)",
                          m.sender, m.seq, m.text, m.start_s, m.end_s, m.confidence,
@@ -309,6 +318,33 @@ def run_live(device: str | None, rx: Any, out: Output, stop: StopFlag, gain: flo
     out.emit(rx.flush())
 
 
+class AckingReceiver:
+    """--ack-device: the Receiver inside a :class:`edge_runtime.link.LinkCore`
+    that acknowledges what is addressed to us; same feed/flush/skip/stats
+    interface as the Receiver, so the capture loop is unchanged. Returns every
+    message the receiver reported (the link's ACKs included, for the log)."""
+
+    def __init__(self, core: Any, speaker: Any) -> None:
+        self.core, self.speaker = core, speaker
+
+    @property
+    def stats(self) -> dict:
+        return self.core.rx.stats        # the capture loop counts overflows into it
+
+    def feed(self, chunk: np.ndarray) -> list:
+        self.core.hear(chunk)
+        tr = self.core.next_transmission()
+        if tr is not None:
+            self.speaker.put(tr)
+        return list(self.core.heard)
+
+    def flush(self) -> list:
+        return self.core.rx.flush()
+
+    def skip(self, n_samples: int, overflow: bool = True) -> list:
+        return self.core.rx.skip(n_samples, overflow)
+
+
 # ---------------------------------------------------------------------------- main
 def _main(argv: list[str] | None) -> int:
     p = build_parser()
@@ -326,6 +362,12 @@ def _main(argv: list[str] | None) -> int:
         log.info("%s: %.2f s of audio", a.input, len(wav) / SR)
     elif a.device:
         audio_io.find_device(a.device, kind="input")   # unknown device: exit 2
+    if a.ack_device is not None:
+        if a.id is None:
+            p.error("--ack-device needs --id (the robot whose messages to acknowledge)")
+        if a.input is not None:
+            p.error("--ack-device and --input exclude each other")
+        audio_io.find_device(a.ack_device, kind="output")
     # The signal handlers go in before the (slow) model load: SIGTERM during
     # start-up is a clean stop too.
     with StopFlag() as stop:
@@ -336,9 +378,18 @@ def _main(argv: list[str] | None) -> int:
             from .seqstate import state_dir
 
             replay = str(state_dir() / f"replay-{'any' if a.id is None else a.id}.json")
-        rx = Receiver(bundle=load_bundle(a.models, a.threads), my_id=a.id,
+        bundle = load_bundle(a.models, a.threads)
+        rx = Receiver(bundle=bundle, my_id=a.id,
                       accept_from=a.accept_from, key=key, replay_state=replay)
         out = Output(a.json, a.show_invalid, a.exec_cmd)
+        speaker = None
+        if a.ack_device is not None:
+            from .link import LinkCore, Speaker
+            from .transmitter import Transmitter
+
+            speaker = Speaker(audio_io.find_device(a.ack_device, kind="output"))
+            rx = AckingReceiver(LinkCore(Transmitter(bundle=bundle, sender=a.id, key=key), rx),
+                                speaker)
         try:
             if wav is not None:
                 run_file(wav, rx, out, stop, a.input_gain)
@@ -346,6 +397,9 @@ def _main(argv: list[str] | None) -> int:
                 run_live(a.device, rx, out, stop, a.input_gain)
         finally:
             out.close()
+            if speaker is not None:
+                speaker.close(wait_s=2.0)
+                log.info("link: %s", json.dumps(rx.core.stats))
             log.info("stats: %s", json.dumps(rx.stats))
     return 0
 

@@ -148,7 +148,9 @@ class Outgoing:
         return None if self.done_s is None else self.done_s - self.submitted_s
 
     def report(self) -> "DeliveryReport":
-        return DeliveryReport(to=self.to, seq=self.seq, tries=self.tries,
+        # the seq as it goes on the air (what the receiver prints)
+        seq = self.seq % (framing.AUTH_SEQ_MOD if self.authenticated else framing.SEQ_MOD)
+        return DeliveryReport(to=self.to, seq=seq, tries=self.tries,
                               acknowledged=self.state == "acknowledged",
                               latency_s=self.latency_s, reliable=self.reliable)
 

@@ -348,6 +348,13 @@ class ChirpSensor:
 
     def push(self, x: np.ndarray) -> tuple[bool, float]:
         x = np.asarray(x, np.float64).reshape(-1)
+        step = self.keep - self.m - FIR_TAPS     # new positions one FFT can score
+        if len(x) > step:
+            res = [self._push(x[i: i + step]) for i in range(0, len(x), step)]
+            return any(r[0] for r in res), max(r[1] for r in res)
+        return self._push(x)
+
+    def _push(self, x: np.ndarray) -> tuple[bool, float]:
         self._buf = np.concatenate((self._buf, x))[-self.keep:]
         self._new = min(self._new + len(x), len(self._buf) - self.m)
         if self._new <= 0 or len(self._buf) < self.m + 1:

@@ -392,25 +392,6 @@ def test_ringbuffer_threaded_producer_consumer():
 # ---------------------------------------------------------------------------------------
 # Live: headless PulseAudio loopback (tests/audio_loopback/setup.sh)
 # ---------------------------------------------------------------------------------------
-def _loopback_status() -> str | None:
-    """None when the loopback is usable, else the reason to skip."""
-    if not shutil.which("pactl"):
-        return "pactl not installed (run tests/audio_loopback/setup.sh as root)"
-    try:
-        r = subprocess.run(["pactl", "info"], capture_output=True, text=True, timeout=5)
-    except (OSError, subprocess.TimeoutExpired) as e:
-        return f"pactl info failed: {e}"
-    if r.returncode != 0 or "Default Sink: loop" not in r.stdout:
-        return "PulseAudio loopback not running (run tests/audio_loopback/setup.sh as root)"
-    try:
-        names = [d["name"] for d in list_devices(None)]
-    except AudioIOError as e:
-        return str(e)
-    if "loop_sink" not in names or "loop_monitor" not in names:
-        return f"ALSA PCMs loop_sink/loop_monitor not listed by PortAudio: {names}"
-    return None
-
-
 PLAYER = """
 import sys
 from edge_runtime.audio_io import find_device, load_wav, play
@@ -429,12 +410,10 @@ def live_tone(f: float, dur: float, sr: int = 16000) -> np.ndarray:
 
 
 @pytest.mark.live
-def test_live_loopback_tone_between_processes(tmp_path):
+def test_live_loopback_tone_between_processes(tmp_path, loopback):
     """A subprocess plays a tone on the device matching "sink"; this process records it
     on the device matching "monitor" and must get it back sample for sample."""
-    reason = _loopback_status()
-    if reason:
-        pytest.skip(reason)
+    loopback()
     sr, f, dur, volume = 16000, 1000.0, 0.6, 0.5
     wav_path = tmp_path / "tone.wav"
     write_wav(wav_path, live_tone(f, dur, sr), sr)

@@ -1,0 +1,100 @@
+"""edge_runtime.link.LinkCore on a simulated air (benchmarks/bench_link.py's
+timeline, the shipped models): acknowledgements, retransmission after a lost
+ACK, once-only delivery, give-up, and the usage rules."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from benchmarks import bench_link as bl
+from edge_runtime import framing, vocab
+from edge_runtime.link import LinkTiming
+
+
+@pytest.fixture(scope="module")
+def bundle():
+    return bl.load_bundle(None)
+
+
+def robots(bundle, plan1, ids=(1, 2)):
+    t = LinkTiming()
+    return [bl.make_robot(i, bundle, plan1 if i == ids[0] else [], True, 0, t) for i in ids]
+
+
+def test_acknowledged_once_each_on_quiet_air(bundle):
+    msgs = [(2, vocab.encode(x)) for x in ("<STOP>", "<GO>", "<STOP>")]
+    rs = robots(bundle, msgs)
+    air = bl.Air(40.0, 0.0, 0)
+    bl.simulate(rs, air, 35.0, progress=False)
+    sent = rs[0].sent
+    assert [o.state for o in sent] == ["acknowledged"] * 3
+    assert [o.tries for o in sent] == [1, 1, 1]
+    assert [m.text for _, m in rs[1].got] == ["<STOP>", "<GO>", "<STOP>"]   # the repeat is not swallowed
+    assert rs[1].core.stats["ack_tx"] == 3 and rs[0].core.rx.stats["own"] >= 3
+    # stop and wait: the next message goes out only after the previous ACK
+    assert all(b.first_on_air_s >= a.done_s for a, b in zip(sent, sent[1:]))
+
+
+def test_lost_ack_means_retransmission_delivered_once(bundle):
+    """The first ACK never reaches the air: robot 1 retransmits the same seq,
+    robot 2 acknowledges it again but delivers the message only once."""
+    rs = robots(bundle, [(2, vocab.encode("<GOTO> bay 3"))])
+    air = bl.Air(40.0, 0.0, 0)
+    dropped = []
+
+    class DropFirstAck(list):
+        def append(self, o):
+            if o.kind == "ack" and not dropped:
+                dropped.append(o)
+                o.aborted = True      # never heard
+            super().append(o)
+    air.on_air = DropFirstAck()
+    bl.simulate(rs, air, 35.0, progress=False)
+    out = rs[0].sent[0]
+    assert dropped and out.state == "acknowledged" and out.tries == 2
+    assert [m.text for _, m in rs[1].got] == ["<GOTO> bay 3"]
+    assert rs[1].core.rx.stats["duplicates"] == 1 and rs[1].core.stats["ack_tx"] == 2
+
+
+def test_no_such_robot_gives_up_after_retries(bundle):
+    rs = robots(bundle, [(3, vocab.encode("hello"))])
+    air = bl.Air(60.0, 0.0, 0)
+    bl.simulate(rs, air, 55.0, progress=False)
+    out = rs[0].sent[0]
+    assert out.state == "failed" and out.tries == 4
+    assert out.latency_s is not None and out.latency_s < 30.0
+    rep = out.report()
+    assert not rep.acknowledged and rep.seq == out.seq % framing.SEQ_MOD
+
+
+def test_reliable_broadcast_is_a_usage_error(bundle):
+    rs = robots(bundle, [])
+    with pytest.raises(ValueError, match="destination"):
+        rs[0].core.submit(vocab.encode("hi"), to=None, reliable=True)
+
+
+def test_ack_payload_roundtrip_and_not_a_message():
+    for auth in (False, True):
+        for seq in (0, 5, 15, 40_000):
+            p = framing.ack_payload(seq, auth)
+            assert framing.parse_ack(p) == seq % (framing.AUTH_SEQ_MOD if auth else framing.SEQ_MOD)
+    assert framing.parse_ack(vocab.encode("<ACK> ok")) is None     # text after <ACK>: a message
+    assert framing.parse_ack(vocab.encode("hello")) is None
+
+
+def test_chirp_sensor_sees_a_talker_within_its_lead(bundle):
+    """The onset is sensed 40 ms into the chirp, whatever the chunk size, and
+    real noise stays under the threshold."""
+    from benchmarks.streams import load_noise, noise_files
+    from edge_runtime.preamble import ChirpSensor, assemble
+
+    sig = assemble(np.zeros(4000, np.float32))
+    x = np.concatenate([np.zeros(5000, np.float32), sig])
+    for chunk in (320, 1600):
+        s = ChirpSensor()
+        first = next(i for i in range(0, len(x), chunk) if s.push(x[i: i + chunk])[0])
+        assert first + chunk >= 5000 + 1600 and first <= 5000 + 1600 + 640 + chunk
+    for rel in noise_files()[:4]:
+        s = ChirpSensor()
+        y = load_noise(rel) * np.float32(0.1)
+        assert not any(s.push(y[i: i + 320])[0] for i in range(0, len(y), 320)), rel
