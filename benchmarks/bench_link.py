@@ -16,8 +16,8 @@ lead silence overlaps another robot's audible start is aborted by its robot
   single-shot delivery rate that sets the noise level (target ~70%);
 * ``reliable``: 3 robots, each sends ``--per-pair`` messages to each other
   robot with --reliable (stop and wait, up to 4 tries), listen-before-talk on;
-* ``quiet``: one robot sends 10-symbol messages to another on a quiet air:
-  time to acknowledgement against one transmission's air time.
+* ``quiet``: one robot sends 10-symbol messages to another on a quiet air,
+  3 s apart: time to acknowledgement against one transmission's air time.
 
 Payloads: half uniformly random (exporter.corpus.random_payload), half from
 the held-out corpus split, on seeds the fine-tune never drew. Figures: acknowledged
@@ -100,6 +100,8 @@ class Robot:
     plan: list[tuple[int, list[int]]]          # (to, payload ids) still to send
     reliable: bool
     current: Any = None
+    gap_s: float = 0.0                          # the application waits this long between messages
+    next_at: float = 0.0
     sent: list[Any] = field(default_factory=list)
     got: list[tuple[float, Any]] = field(default_factory=list)
     lead_check: OnAir | None = None
@@ -150,7 +152,8 @@ def simulate(robots: list[Robot], air: Air, max_s: float, progress: bool = True)
                 if r.current is not None:
                     r.sent.append(r.current)
                     r.current = None
-                if r.plan:
+                    r.next_at = t / SR + r.gap_s
+                if r.plan and t / SR >= r.next_at:
                     to, ids = r.plan.pop(0)
                     r.current = r.core.submit(ids, to=to, reliable=r.reliable)
             tr = r.core.next_transmission()
@@ -271,8 +274,9 @@ def run(scenario: str, bundle: Any, snr_db: float | None, per_pair: int, seed: i
                 msgs.append((2, p))
         robots = [make_robot(1, bundle, msgs, True, seed, timing),
                   make_robot(2, bundle, [], True, seed, timing)]
-        air = Air(120.0, 0.0, seed)
-        sim_s = simulate(robots, air, 110.0, progress)
+        robots[0].gap_s = 3.0     # a command now and then: the air is idle when each is sent
+        air = Air(150.0, 0.0, seed)
+        sim_s = simulate(robots, air, 140.0, progress)
         res = score(robots, air, sim_s)
         one = [len(o.audio) / SR for o in robots[0].sent]
         res["one_transmission_s"] = float(np.median(one))

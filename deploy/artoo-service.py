@@ -149,7 +149,18 @@ def build_argv(tool: str, cfg: dict, prefix: str) -> list[str]:
         hook = setting(cfg, "rx", "exec")
         if hook:
             argv += ["--exec", str(hook)]
+        if setting(cfg, "rx", "ack", False) is True:
+            # acknowledge on the speaker the transmit socket uses
+            argv += ["--ack-device", str(setting(cfg, "tx", "device") or "default")]
     else:
+        if setting(cfg, "tx", "reliable", False) is True:
+            if setting(cfg, "tx", "to") is None:
+                log("reliable = true needs `to` (broadcasts are never acknowledged); "
+                    "sending without acknowledgements")
+            else:
+                # the delivery result goes back to the socket client as a JSON line
+                argv += ["--reliable", "--listen", str(setting(cfg, "rx", "device") or "default"),
+                         "--json"]
         argv.append("-")  # one message per line on stdin (the socket)
 
     extra = setting(cfg, tool, "extra_args", [])

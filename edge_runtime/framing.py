@@ -529,8 +529,8 @@ class Reassembler:
     message has arrived (at once for one-segment messages), else None.
     Messages are keyed by (sender, seq): the same text sent twice is two
     messages; the same transmission heard again is delivered once if it comes
-    (a) within ``dedupe_s`` of the first delivery (an echo, a second
-    microphone), or (b) within ``retry_s`` and nothing newer has been heard
+    (a) within ``dedupe_s`` of the last copy (an echo, a second
+    microphone), or (b) within ``retry_s`` of it and nothing newer has been heard
     from that sender since: a stop-and-wait sender (:mod:`edge_runtime.link`)
     repeats a message until it is acknowledged and never goes back, so a copy
     of its latest message is a retransmission, while one from 16 messages ago
@@ -596,6 +596,9 @@ class Reassembler:
         dup = self._duplicate(seg, key, t)
         if dup:
             assert isinstance(dup, Assembled)
+            # retry_s counts from the latest copy: retries of one message may
+            # together span longer than retry_s on a busy air
+            self._history[key] = (t, dup)
             if report_duplicates and seg.last:
                 return Assembled(dup.sender, dup.dest, dup.seq, dup.ids, dup.segments, duplicate=True)
             return None

@@ -191,6 +191,7 @@ class Transmission:
     start_s: float
     outgoing: Outgoing | None = None
     abortable_s: float = FRAME.lead_s
+    ack_job: Any = None
 
     @property
     def duration_s(self) -> float:
@@ -312,7 +313,7 @@ class LinkCore:
             log.debug("ACK to %d for seq %d dropped (stale)", job.to, job.seq)
         if self.acks and idle >= self.t.sifs_s:
             job = self.acks.popleft()
-            return self._start(Transmission(self._ack_wav(job), "ack", now))
+            return self._start(Transmission(self._ack_wav(job), "ack", now, ack_job=job))
         head = self._head()
         if head is None or self._busy:
             return None
@@ -333,6 +334,8 @@ class LinkCore:
         self.stats["aborted"] += 1
         self._talk_from = self._talk_until = -1.0
         if tr.kind == "ack":
+            if tr.ack_job is not None:
+                self.acks.appendleft(tr.ack_job)   # still owed: after the other talker
             return
         out = tr.outgoing
         assert out is not None

@@ -276,7 +276,7 @@ class Receiver:
 
     def __init__(self, models_dir: str | None = None, bundle: Any = None, threads: int = 1,
                  sample_rate: int = AUDIO.sample_rate, *, threshold: float = DEFAULT_THRESHOLD,
-                 early_step_s: float = 0.5, dedupe_s: float = 10.0,
+                 early_step_s: float = 0.5, dedupe_s: float = 10.0, retry_s: float = 60.0,
                  min_invalid_tokens: int = 4, recover: bool = True,
                  my_id: int | None = None, accept_from: Iterable[int] | None = None,
                  key: Key | None = None, replay_state: str | None = None,
@@ -318,7 +318,7 @@ class Receiver:
         # chirp start -> detection reported: at most one scanner block + spacing + chirp.
         self.latency = DEFAULT_BLOCK + int(round(MIN_SPACING_S * SR)) + 2 * chirp_guard
         self.capacity = self.window + self.latency + self.noise_len + chirp_guard + SR
-        self.reassembler = framing.Reassembler(dedupe_s=dedupe_s)
+        self.reassembler = framing.Reassembler(dedupe_s=dedupe_s, retry_s=retry_s)
         self.stats = dict(detections=0, decodes=0, segments=0, valid=0, invalid=0,
                           recovered=0, corrected=0, not_for_us=0, refused=0, duplicates=0,
                           acks=0, own=0, overflows=0, skipped_samples=0, late=0)

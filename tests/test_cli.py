@@ -173,7 +173,7 @@ def test_file_roundtrip_json(ps, tmp_path, capsys):
         assert g["from"] == 0 and g["to"] is None and g["authenticated"] is False
         assert set(g) == {"text", "tokens", "valid", "from", "to", "seq", "start_s", "end_s",
                           "confidence", "snr_db", "segments", "authenticated", "corrected",
-                          "reason"}
+                          "reason", "ack"}
         assert g["tokens"] == vocab.encode(g["text"])
     assert got[0]["start_s"] == pytest.approx(0.1, abs=0.01)
     assert got[0]["end_s"] < got[1]["start_s"]

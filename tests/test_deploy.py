@@ -160,6 +160,15 @@ def test_wrapper_argv(tmp_path):
     assert argv[-3:] == ["--device", "hw:2,0", "-"]
     text = w.build_argv("rx", {"rx": {"output": "text"}}, str(tmp_path))
     assert "--json" not in text and "--device" not in text
+    # reliable delivery: the receiver acknowledges on the tx speaker, the socket waits
+    cfg2 = {"id": 2, "device": "usb", "rx": {"ack": True}, "tx": {"device": "hw:2,0"}}
+    rx = w.build_argv("rx", cfg2, str(tmp_path))
+    assert rx[rx.index("--ack-device") + 1] == "hw:2,0"
+    tx = w.build_argv("tx", {"id": 1, "tx": {"reliable": True, "to": 2}, "rx": {"device": "mic"}},
+                      str(tmp_path))
+    assert " ".join(tx).endswith("--to 2 --reliable --listen mic --json -")
+    no_dest = w.build_argv("tx", {"tx": {"reliable": True}}, str(tmp_path))
+    assert "--reliable" not in no_dest
 
 
 def test_wrapper_flag_probe():

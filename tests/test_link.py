@@ -62,7 +62,9 @@ def test_repeated_command_three_processes(tmp_path):
 def test_same_audio_twice_is_one_delivery(ps, tmp_path):
     a = tx_for(ps, tmp_path).synthesize("<LEFT> 90")
     msgs = feed_all(Receiver(bundle=ps), stream(a, a))
-    assert [m.text for m in msgs] == ["<LEFT> 90"]
+    assert [m.text for m in msgs if m.valid] == ["<LEFT> 90"]
+    # the copy is reported, not delivered (a link acknowledges it again)
+    assert [(m.reason, m.text) for m in msgs if not m.valid] == [("duplicate", "<LEFT> 90")]
 
 
 def test_addressing_and_accept_from(ps, tmp_path):

@@ -163,7 +163,7 @@ def test_roundtrip_short(tx, bundle):
     assert m.snr_db is None                       # digital silence before the chirp
     d = m.to_dict()
     assert set(d) == {"text", "tokens", "valid", "from", "to", "seq", "start_s", "end_s",
-                      "confidence", "snr_db", "segments", "authenticated", "corrected", "reason"}
+                      "confidence", "snr_db", "segments", "authenticated", "corrected", "reason", "ack"}
     assert rx.stats["valid"] == 1 and rx.stats["detections"] == 1 and rx.stats["invalid"] == 0
 
 
@@ -243,13 +243,14 @@ def test_other_sample_rate(tx, bundle):
 # ----------------------------------------------------------------------------- robustness
 def test_duplicates_suppressed_within_window(tx, bundle):
     one = np.concatenate([silence(0.3), tx.synthesize("<STOP> go"), silence(0.3)])
-    rx = Receiver(bundle=bundle, dedupe_s=10.0)
+    rx = Receiver(bundle=bundle, dedupe_s=10.0, retry_s=12.0)
     msgs = feed_all(rx, np.concatenate([one, one, one]))
-    assert len(msgs) == 1 and msgs[0].valid
-    assert rx.stats["segments"] == 3 and rx.stats["valid"] == 1
-    # the same transmission again after the dedupe window is a new message
-    msgs = feed_all(rx, np.concatenate([silence(11.0), one]))
-    assert [m.text for m in msgs] == ["<STOP> go"]
+    assert [m.text for m in msgs if m.valid] == ["<STOP> go"]
+    assert [m.reason for m in msgs if not m.valid] == ["duplicate", "duplicate"]
+    assert rx.stats["segments"] == 3 and rx.stats["valid"] == 1 and rx.stats["duplicates"] == 2
+    # the same transmission again after retry_s is a new message
+    msgs = feed_all(rx, np.concatenate([silence(13.0), one]))
+    assert [m.text for m in msgs] == ["<STOP> go"] and msgs[0].valid
 
 
 def test_corrupt_audio_is_never_valid(tx, bundle):
