@@ -280,7 +280,7 @@ class Receiver:
                  min_invalid_tokens: int = 4, recover: bool = True,
                  my_id: int | None = None, accept_from: Iterable[int] | None = None,
                  key: Key | None = None, replay_state: str | None = None,
-                 levels: Sequence[int] = framing.LEVELS) -> None:
+                 levels: Sequence[int] = framing.LEVELS, combine_s: float = 30.0) -> None:
         if bundle is None:
             from .inference import ModelBundle  # lazy: onnxruntime import is slow on a Pi
 
@@ -321,7 +321,7 @@ class Receiver:
         self.reassembler = framing.Reassembler(dedupe_s=dedupe_s, retry_s=retry_s)
         self.stats = dict(detections=0, decodes=0, segments=0, valid=0, invalid=0,
                           recovered=0, corrected=0, not_for_us=0, refused=0, duplicates=0,
-                          acks=0, own=0, overflows=0, skipped_samples=0, late=0)
+                          acks=0, own=0, combined=0, overflows=0, skipped_samples=0, late=0)
         self._buf = np.zeros(0, np.float32)
         self._buf_start = 0            # absolute index of self._buf[0]
         self._end = 0                  # absolute index just past the last sample
@@ -329,6 +329,9 @@ class Receiver:
         self._scan_offset = 0          # absolute index of the scanner's sample 0
         self._pending: list[_Pending] = []
         self.recent_chirps: deque[float] = deque(maxlen=16)   # chirp starts (stream s), newest last
+        # failed detections kept for soft combining with a retransmission (_combine)
+        self._failed: deque[tuple[int, _Attempt]] = deque(maxlen=4)
+        self.combine_s = float(combine_s)
         self._seg_info: OrderedDict[tuple[int, int], dict[int, _SegInfo]] = OrderedDict()
 
     # ------------------------------------------------------------------ public
@@ -512,8 +515,11 @@ class Receiver:
                 if att.segment is not None:
                     return True, self._accept(p, att)
             att = self._final(p)
+            if att is None:
+                att = self._combine(p)
             if att is not None:
                 return True, self._accept(p, att)
+            self._remember_failed(p)
             return True, self._reject(p)
         if n_av < self.min_len:
             return False, []
@@ -612,6 +618,45 @@ class Receiver:
                 return att
         return None
 
+    def _remember_failed(self, p: _Pending) -> None:
+        w = p.longest
+        if w is not None and w.logp is not None and w.logp.shape[0] >= 8:
+            self._failed.append((p.chirp_start, w))
+
+    def _combine(self, p: _Pending) -> _Attempt | None:
+        """Soft combining of retransmissions (chase combining, as in HARQ): a
+        link repeats an unacknowledged frame identically, so the CTC frames of
+        two failed copies, each window starting at its own first token, line
+        up. Their log-posteriors are added (both copies' evidence; the noise
+        is independent) and the sum goes through the full FEC schedule, for
+        at most framing.COMBINE_WINDOWS earlier failed detections of the last
+        ``combine_s``, newest first (counted in framing.false_accept_bound)."""
+        cur = p.longest
+        if not self.recover or cur is None or cur.logp is None:
+            return None
+        horizon = p.chirp_start - int(self.combine_s * SR)
+        tried = 0
+        for k in range(len(self._failed) - 1, -1, -1):
+            t_old, old = self._failed[k]
+            if t_old < horizon or old.logp is None:
+                continue
+            n = min(old.logp.shape[0], cur.logp.shape[0])
+            if n < 8:
+                continue
+            lp = _log_softmax(old.logp[:n] + cur.logp[:n])
+            n_real = int(round(cur.n_real * n / cur.logp.shape[0]))
+            att = self._read(p, lp, lp.argmax(axis=1), n_real, cur.length, cur.shift, full=True)
+            tried += 1
+            if att.segment is not None:
+                del self._failed[k]
+                self.stats["combined"] += 1
+                log.debug("detection at %.2f s decoded combined with the one at %.2f s",
+                          p.chirp_start / SR, t_old / SR)
+                return att
+            if tried >= framing.COMBINE_WINDOWS:
+                break
+        return None
+
     def _read(self, p: _Pending, lp: np.ndarray, best: np.ndarray, n_real: int, n: int,
               shift: int, full: bool = False) -> _Attempt:
         """Greedy CTC collapse of the frame label path ``best``, then the
@@ -701,6 +746,17 @@ class Receiver:
                         seg = decode(word, lv, tuple(sorted(order[:e].tolist())))
                         if seg is not None:
                             return seg
+        # In low SNR the ASR often misreads the EOS and reads the noise
+        # after the frame as tokens (then an EOS, or none): every shorter
+        # codeword length is a candidate prefix (greedy only; counted in
+        # framing.false_accept_bound).
+        for lv in self.levels:
+            for n in sorted(framing.DATA_LENGTH[lv]):
+                if n >= m - 1:
+                    break
+                seg = decode(body[:n], lv)
+                if seg is not None:
+                    return seg
         return None
 
     def _snr_db(self, p: _Pending, end: int) -> float | None:
