@@ -25,7 +25,10 @@ Protocol, per robot:
   floor (:class:`CarrierSense`). A data frame goes at once if the air has been
   idle for ``difs_s``; otherwise it draws a backoff of 0..CW-1 slots, which
   counts down only during idle air (after ``difs_s`` of it) and freezes while
-  someone talks. CW doubles on each retry. After each of its own data frames
+  someone talks (CW 32 slots of 0.1 s: two robots collide only if they
+  draw the same slot; no growth per retry, since most losses here are noise,
+  not collisions). An ACK that had to wait adds 0..3 slots, so two owed ACKs
+  do not answer on the same hop. After each of its own data frames
   a robot draws a post-backoff, so a busy sender cannot hog the air. An ACK
   waits only ``sifs_s`` of idle air, so it wins over new traffic.
 * **Yield.** A frame that has been handed to the speaker cannot be recalled;
@@ -71,12 +74,13 @@ class LinkTiming:
 
     difs_s: float = 0.4        # idle air before a data frame (longer than a receiver's decode + sifs)
     sifs_s: float = 0.05       # idle air before an ACK
+    ack_jitter_slots: int = 4  # an ACK that had to wait for the air adds 0..3 slots (two owed ACKs)
     slot_s: float = 0.1        # backoff slot: > sensing latency (3 hops) + audio buffering
-    cw_min: int = 16           # backoff window, slots (first try; two contenders collide only in the same slot)
-    cw_max: int = 32           # CW grows 1.5x per retry up to this: most losses are noise, not collisions
-    ack_margin_s: float = 1.0  # ack wait = decode + sifs + ACK air time + decode + this
+    cw_min: int = 32           # backoff window, slots (first try): two contenders collide in the same slot
+    cw_max: int = 32           # no growth: most losses are noise, not collisions, and a give-up stays < 30 s
+    ack_margin_s: float = 0.7  # ack wait = decode + sifs + ACK air time + decode + this
     ack_stale_s: float = 2.0   # an ACK not on the air this long after its message is dropped
-    echo_s: float = 0.3        # after our own transmission: still our voice in the room
+    echo_s: float = 0.1        # after our own transmission (its 0.15 s tail included): audio I/O latency
     max_energy_busy_s: float = 4.0  # energy alone holds the air at most this long (noise, not a frame)
     chirp_hold_s: float = 2.5  # a sensed chirp holds the air until the receiver takes it over, at most this
 
@@ -208,6 +212,8 @@ class _AckJob:
     seq: int
     authenticated: bool
     due_s: float               # stale after this
+    delay_s: float = 0.0       # extra idle time it waits (drawn once it had to defer)
+    deferred: bool = False
 
 
 class LinkCore:
@@ -311,13 +317,22 @@ class LinkCore:
         while self.acks and self.acks[0].due_s < now:
             job = self.acks.popleft()
             log.debug("ACK to %d for seq %d dropped (stale)", job.to, job.seq)
-        if self.acks and idle >= self.t.sifs_s:
+        if self.acks and self._busy and not self.acks[0].deferred:
+            # someone else has the air: when it frees, other robots may owe
+            # ACKs too, so do not all answer on the same hop
+            self.acks[0].deferred = True
+            self.acks[0].delay_s = self.t.slot_s * int(self.rng.integers(0, self.t.ack_jitter_slots))
+        if self.acks and idle >= self.t.sifs_s + self.acks[0].delay_s:
             job = self.acks.popleft()
             return self._start(Transmission(self._ack_wav(job), "ack", now, ack_job=job))
         head = self._head()
-        if head is None or self._busy:
+        if head is None or head.state == "ack_wait":
             return None
-        if head.state == "ack_wait":
+        if self._busy:
+            # DCF: a frame that finds the air busy always backs off, even if an
+            # earlier backoff ran out (else every waiting robot goes at once)
+            if not self._backoff:
+                self._draw_backoff(head.tries)
             return None
         if self._backoff is None and head.tries == 0 and idle >= self.t.difs_s:
             return self._start_data(head, now)
@@ -483,7 +498,8 @@ class LinkCore:
             else:
                 self._energy_busy_since = None
             # our own voice is on the air too: no idle time (and no slots) during it
-            busy = eb or pending or t < self._frame_until or self._own(t)
+            busy = (eb or pending or t < self._frame_until or t < self.rx.more_until
+                    or self._own(t))
             if busy:
                 if not self._busy:
                     self._slot_clock = 0.0

@@ -329,6 +329,10 @@ class Receiver:
         self._scan_offset = 0          # absolute index of the scanner's sample 0
         self._pending: list[_Pending] = []
         self.recent_chirps: deque[float] = deque(maxlen=16)   # chirp starts (stream s), newest last
+        # stream time until which a message's next segment is still due (a
+        # segment other than the last was decoded): tail + gap + lead + chirp
+        self.more_until = -1.0
+        self.segment_gap_s = FRAME.tail_s + 0.5 + FRAME.lead_s + FRAME.preamble_s
         # failed detections kept for soft combining with a retransmission (_combine)
         self._failed: deque[tuple[int, _Attempt]] = deque(maxlen=4)
         self.combine_s = float(combine_s)
@@ -792,6 +796,10 @@ class Receiver:
                   len(seg.payload), seg.corrected)
         msg = self.reassembler.add(seg, p.token_start / SR, report_duplicates=True)
         if msg is None:
+            if not seg.last:
+                # the next segment follows after the inter-segment gap: the air
+                # is not free for a link's ACK in between (see more_until)
+                self.more_until = max(self.more_until, att.end / SR + self.segment_gap_s)
             return []
         if msg.duplicate:
             info = {seg.index: info[seg.index]}
