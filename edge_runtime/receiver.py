@@ -642,7 +642,7 @@ class Receiver:
         tried = 0
         for k in range(len(self._failed) - 1, -1, -1):
             t_old, old = self._failed[k]
-            if t_old < horizon or old.logp is None:
+            if t_old < horizon or old.logp is None or old.logp.shape[1] != cur.logp.shape[1]:
                 continue
             n = min(old.logp.shape[0], cur.logp.shape[0])
             if n < 8:
