@@ -317,8 +317,8 @@ def main(argv: list[str] | None = None) -> int:
                                 epilog=__doc__.split("\n", 1)[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenario", choices=("single", "reliable", "quiet", "all"), default="all")
-    p.add_argument("--snr-db", type=float, default=-7.0,
-                   help="mixed noise under the transmissions' active power (default -7)")
+    p.add_argument("--snr-db", type=float, default=-7.5,
+                   help="mixed noise under the transmissions' active power (default -7.5: single-shot delivery about 70%%)")
     p.add_argument("--per-pair", type=int, default=10, help="messages per ordered robot pair (default 10)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--models", default=None)
