@@ -192,7 +192,6 @@ def collisions(air: Air) -> tuple[int, int]:
 
 
 def score(robots: list[Robot], air: Air, sim_s: float) -> dict:
-    by_id = {r.id: r for r in robots}
     sent_ids = {}                       # (sender, seq%16, ids) -> Outgoing
     order: dict[tuple[int, int], list[tuple[int, ...]]] = {}
     for r in robots:

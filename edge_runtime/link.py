@@ -40,7 +40,6 @@ Protocol, per robot:
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from collections import deque
