@@ -13,6 +13,18 @@
     artoo-rx --exec /usr/local/bin/robot-command
                                           run a command per valid message, the
                                           message JSON on its standard input
+    artoo-rx --exec 'printf "%s\n" "$ARTOO_TEXT" >> inbox'
+                                          the text in an environment variable
+                                          (quote it: it is what a stranger said)
+
+--exec hooks run one at a time in arrival order, each in its own process
+group, killed after --exec-timeout (default 10 s). Their output goes to the
+log (stderr), never into the message stream. Environment: ARTOO_TEXT,
+ARTOO_FROM, ARTOO_TO ("" = broadcast), ARTOO_SEQ, ARTOO_AUTHENTICATED (1/0);
+stdin: the message JSON line. Up to --exec-queue hooks wait; beyond that a live
+receiver logs an ERROR naming the message and does not run its hook (the
+message is still printed), while --input waits. At exit the running hook is
+killed; with --input every queued hook runs first.
 
 Runs until Ctrl-C / SIGTERM (clean exit 0) or the end of --input. Detections
 that fail their checks, and messages refused by --key (reason "bad tag",
@@ -30,7 +42,6 @@ import json
 import logging
 import os
 import signal
-import subprocess
 import sys
 import threading
 import time
@@ -38,9 +49,9 @@ from typing import Any
 
 import numpy as np
 
-from . import audio_io
+from . import audio_io, hooks
 from .cli_common import (ArgumentParser, add_common_args, add_link_args, id_list, load_bundle,
-                         load_key, one_line, run_main, setup_logging)
+                         load_key, one_line, positive_float, run_main, setup_logging)
 from .config import AUDIO
 
 PROG = "artoo-rx"
@@ -52,7 +63,6 @@ RING_S = 10.0
 STALL_S = 5.0              # no samples for this long: the device is gone
 BACKOFF_MIN_S, BACKOFF_MAX_S = 0.5, 10.0
 STABLE_S = 10.0            # a stream that delivered this long resets the backoff
-MAX_HOOKS = 8
 
 
 def parse_gain(s: str) -> float:
@@ -82,6 +92,12 @@ def build_parser() -> ArgumentParser:
                    help="also print detections that failed their CRC (valid: false)")
     p.add_argument("--exec", metavar="CMD", dest="exec_cmd",
                    help="shell command run for every valid message, message JSON on stdin")
+    p.add_argument("--exec-timeout", type=positive_float("--exec-timeout", 0.001), metavar="S",
+                   default=hooks.DEFAULT_TIMEOUT_S,
+                   help=f"kill a hook's process group after S seconds "
+                        f"(default {hooks.DEFAULT_TIMEOUT_S:g})")
+    p.add_argument("--exec-queue", type=int, default=hooks.DEFAULT_QUEUE, metavar="N",
+                   help=f"hooks that may wait (default {hooks.DEFAULT_QUEUE})")
     add_link_args(p)
     p.add_argument("--ack-device", metavar="NAME",
                    help="acknowledge messages addressed to --id on this output device "
@@ -96,11 +112,16 @@ def build_parser() -> ArgumentParser:
 
 # ---------------------------------------------------------------------------- output
 class Output:
-    """Prints messages and runs the --exec hook without blocking the loop."""
+    """Prints messages and hands valid ones to the --exec hook runner.
+    ``wait_for_hooks`` (a recording): a full hook queue makes the caller wait
+    instead of refusing the hook."""
 
-    def __init__(self, as_json: bool, show_invalid: bool, exec_cmd: str | None) -> None:
-        self.as_json, self.show_invalid, self.exec_cmd = as_json, show_invalid, exec_cmd
-        self.hooks: list[subprocess.Popen] = []
+    def __init__(self, as_json: bool, show_invalid: bool, exec_cmd: str | None,
+                 exec_timeout_s: float = hooks.DEFAULT_TIMEOUT_S,
+                 exec_queue: int = hooks.DEFAULT_QUEUE, wait_for_hooks: bool = False) -> None:
+        self.as_json, self.show_invalid = as_json, show_invalid
+        self.hooks = hooks.HookRunner(exec_cmd, exec_timeout_s, exec_queue) if exec_cmd else None
+        self.wait_for_hooks = wait_for_hooks
         self.printed = 0
         self.broken = False
 
@@ -118,8 +139,8 @@ class Output:
             if m.valid or self.show_invalid:
                 line = m.to_json() if self.as_json else (m.text if m.valid else f"[INVALID] {m.text}")
                 self._print(line)
-            if m.valid and self.exec_cmd:
-                self._run_hook(m)
+            if m.valid and self.hooks is not None:
+                self.hooks.submit(m, block=self.wait_for_hooks)
 
     def _print(self, line: str) -> None:
         if self.broken:
@@ -136,45 +157,14 @@ class Output:
             except OSError:
                 pass
 
-    def _run_hook(self, m: Any) -> None:
-        self.reap()
-        if len(self.hooks) >= MAX_HOOKS:
-            log.warning("--exec: %d commands still running; skipping message %r",
-                        len(self.hooks), m.text)
-            return
-        env = dict(os.environ, ARTOO_TEXT=m.text, ARTOO_FROM=str(m.sender),
-                   ARTOO_TO="" if m.dest is None else str(m.dest), ARTOO_SEQ=str(m.seq))
-        try:
-            proc = subprocess.Popen(self.exec_cmd, shell=True, stdin=subprocess.PIPE, env=env)
-        except OSError as e:
-            log.warning("--exec: cannot run %r: %s", self.exec_cmd, e)
-            return
-        try:
-            assert proc.stdin is not None
-            proc.stdin.write((m.to_json() + "\n").encode("utf-8"))
-            proc.stdin.close()
-        except OSError:  # the command did not read its stdin: fine
-            pass
-        self.hooks.append(proc)
-
-    def reap(self) -> None:
-        still = []
-        for proc in self.hooks:
-            rc = proc.poll()
-            if rc is None:
-                still.append(proc)
-            elif rc != 0:
-                log.warning("--exec command exited with status %d", rc)
-        self.hooks = still
-
-    def close(self, wait_s: float = 0.5) -> None:
-        deadline = time.monotonic() + wait_s
-        while self.hooks and time.monotonic() < deadline:
-            self.reap()
-            time.sleep(0.02)
-        self.reap()
-        if self.hooks:
-            log.info("%d --exec command(s) still running at exit", len(self.hooks))
+    def close(self) -> None:
+        """End the hooks: a recording's queued hooks all run first; a live
+        receiver's running hook is killed."""
+        if self.hooks is not None:
+            if self.wait_for_hooks and self.hooks.pending:
+                log.info("waiting for %d queued --exec hook(s)", self.hooks.pending)
+            self.hooks.close(drain=self.wait_for_hooks)
+            log.info("--exec: %s", json.dumps(self.hooks.stats))
 
 
 # ---------------------------------------------------------------------------- signals
@@ -218,7 +208,6 @@ def run_file(wav: np.ndarray, rx: Any, out: Output, stop: StopFlag, gain: float)
         if stop.is_set():
             break
         out.emit(rx.feed(wav[i : i + step]))
-        out.reap()
     out.emit(rx.flush())
 
 
@@ -295,7 +284,6 @@ def run_live(device: str | None, rx: Any, out: Output, stop: StopFlag, gain: flo
             out.emit(rx.feed(chunk))
             if now - opened_at > STABLE_S:
                 backoff = BACKOFF_MIN_S
-        out.reap()
         active = True
         try:
             active = bool(stream.active)
@@ -355,6 +343,8 @@ def _main(argv: list[str] | None) -> int:
         return 0
     if a.threads < 1:
         p.error("--threads must be >= 1")
+    if a.exec_queue < 1:
+        p.error("--exec-queue must be >= 1")
     key = load_key(a.key)                         # bad key file: exit 2 before the audio
     wav = None
     if a.input is not None:
@@ -381,7 +371,8 @@ def _main(argv: list[str] | None) -> int:
         bundle = load_bundle(a.models, a.threads)
         rx = Receiver(bundle=bundle, my_id=a.id,
                       accept_from=a.accept_from, key=key, replay_state=replay)
-        out = Output(a.json, a.show_invalid, a.exec_cmd)
+        out = Output(a.json, a.show_invalid, a.exec_cmd, a.exec_timeout, a.exec_queue,
+                     wait_for_hooks=a.input is not None)
         speaker = None
         if a.ack_device is not None:
             from .link import LinkCore, Speaker

@@ -232,12 +232,7 @@ def test_rx_show_invalid_and_exec(ps, tmp_path, capsys):
     assert [g["valid"] for g in got] == [False, True]
     assert got[0]["seq"] is None and got[0]["reason"] == "checks failed"
     assert got[0]["start_s"] == pytest.approx(0.3, abs=0.01)
-    deadline = time.monotonic() + 10                          # the hook runs detached
-    while time.monotonic() < deadline:
-        if hook_out.exists() and hook_out.read_text().count("\n") >= 2:
-            break
-        time.sleep(0.05)
-    lines = hook_out.read_text().splitlines()
+    lines = hook_out.read_text().splitlines()          # --input waits for its hooks
     assert json.loads(lines[0])["text"] == "<STOP> now" and lines[1] == "<STOP> now"
 
 
@@ -248,6 +243,18 @@ def test_exec_failure_is_logged_not_fatal(ps, tmp_path, capsys):
     assert cli_rx.main(["--input", str(f), "--exec", "exit 3"]) == 0
     cap = capsys.readouterr()
     assert cap.out.splitlines() == ["a", "b"]
+    assert "exited with status 3" in cap.err
+
+
+def test_exec_output_stays_out_of_the_message_stream(ps, tmp_path, capfd):
+    f = tmp_path / "m.wav"
+    assert cli_tx.main(["--out", str(f), "a", "b"]) == 0
+    capfd.readouterr()
+    hook = 'echo "hook says $ARTOO_TEXT"; echo oops >&2'
+    assert cli_rx.main(["--input", str(f), "--json", "--exec", hook]) == 0
+    cap = capfd.readouterr()
+    assert [json.loads(x)["text"] for x in cap.out.splitlines()] == ["a", "b"]
+    assert "hook says a" in cap.err and "hook says b" in cap.err and "oops" in cap.err
 
 
 # ----------------------------------------------------------------------------- live capture
