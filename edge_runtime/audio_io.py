@@ -17,6 +17,7 @@ line plus an indented device list) that names the file or device; callers print
 """
 from __future__ import annotations
 
+import logging
 import math
 import os
 import threading
@@ -26,7 +27,10 @@ from typing import Any
 import numpy as np
 import soundfile as sf
 
+from .audio_diagnosis import explain, native_stderr
 from .config import AUDIO
+
+log = logging.getLogger("artoo.audio")
 
 __all__ = [
     "AudioIOError",
@@ -250,10 +254,27 @@ def write_wav(path: str | os.PathLike, wav: np.ndarray,
     # x * 32768 (libsndfile's read scale, so write/read round-trips within 1/2 LSB),
     # clipped to the int16 range: +1.0 -> 32767, -1.0 -> -32768, never wraps.
     pcm = np.clip(np.round(x.astype(np.float64) * 32768.0), -32768, 32767).astype(np.int16)
+    check_writable(p)
     try:
         sf.write(p, pcm, int(sample_rate), subtype="PCM_16", format="WAV")
     except _SF_ERRORS as e:
         raise AudioIOError(f"{p}: cannot write WAV ({_sf_reason(e)})") from e
+
+
+def check_writable(path: str | os.PathLike) -> None:
+    """Raise AudioIOError naming the cause if ``path`` cannot be created:
+    libsndfile only says "System error"."""
+    p = os.fspath(path)
+    parent = os.path.dirname(os.path.abspath(p))
+    if os.path.isdir(p):
+        raise AudioIOError(f"{p}: is a directory, not a file name")
+    if not os.path.isdir(parent):
+        what = "is not a directory" if os.path.exists(parent) else "does not exist"
+        raise AudioIOError(f"{p}: cannot write: the directory {parent} {what}")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise AudioIOError(f"{p}: cannot write: no permission to write in {parent}")
+    if os.path.exists(p) and not os.access(p, os.W_OK):
+        raise AudioIOError(f"{p}: cannot write: the file is read-only")
 
 
 # ----------------------------------------------------------------------------------------
@@ -264,8 +285,10 @@ _KINDS = ("input", "output", None)
 
 def _sd() -> Any:
     """Import sounddevice on first use, turning a missing PortAudio into AudioIOError."""
+    native: list[str] = []
     try:
-        import sounddevice
+        with native_stderr(native):       # importing runs Pa_Initialize, which is chatty
+            import sounddevice
     except OSError as e:   # sounddevice raises OSError('PortAudio library not found')
         raise AudioIOError(
             "PortAudio library not found; install it with `sudo apt-get install "
@@ -298,10 +321,12 @@ def list_devices(kind: str | None = None) -> list[dict]:
     """
     _check_kind(kind)
     sd = _sd()
+    native: list[str] = []
     try:
-        devices = list(sd.query_devices())
+        with native_stderr(native):
+            devices = list(sd.query_devices())
     except Exception as e:
-        raise AudioIOError(f"cannot list audio devices: {_one_line(e)}") from e
+        raise AudioIOError(f"cannot list audio devices: {_cause(native, e)}") from e
     try:
         hostapis = [str(h["name"]) for h in sd.query_hostapis()]
     except Exception:
@@ -353,7 +378,12 @@ def format_device_list(kind: str | None = None) -> str:
 
 
 def _candidates(devices: list[dict]) -> str:
-    return "\n".join("    " + _device_line(d) for d in devices) or "    (none)"
+    if not devices:
+        from .audio_diagnosis import system_report
+
+        report = system_report()
+        return f"    (none{': ' + report if report else ''})"
+    return "\n".join("    " + _device_line(d) for d in devices)
 
 
 def find_device(query: str | int | None, kind: str | None = None) -> int | None:
@@ -523,12 +553,35 @@ def open_input_stream(device: int | str | None, sample_rate: int = AUDIO.sample_
             ring.note_input_overflow()
         ring.write(indata[:, 0] if indata.shape[1] == 1 else _downmix(indata))
 
+    native: list[str] = []
     try:
-        return sd.InputStream(device=dev, samplerate=float(sample_rate), blocksize=int(blocksize),
-                              channels=1, dtype="float32", callback=callback)
+        with native_stderr(native):
+            return sd.InputStream(device=dev, samplerate=float(sample_rate),
+                                  blocksize=int(blocksize), channels=1, dtype="float32",
+                                  callback=callback)
     except Exception as e:
         raise AudioIOError(f"cannot open input device {_describe(dev, 'input')} at "
-                           f"{sample_rate} Hz: {_one_line(e)}") from e
+                           f"{sample_rate} Hz: {_cause(native, e)}") from e
+
+
+def _cause(native: list[str], e: BaseException) -> str:
+    """PortAudio's message, then the cause if it can be found."""
+    why = explain(native, e)
+    return f"{_one_line(e)}; cause: {why}" if why else _one_line(e)
+
+
+def refresh_devices() -> None:
+    """Re-scan the devices (PortAudio keeps the list it found at start-up, so a
+    USB microphone plugged in later, or a restarted audio server, is not seen).
+    Only call it with no stream open."""
+    sd = _sd()
+    native: list[str] = []
+    try:
+        with native_stderr(native):
+            sd._terminate()
+            sd._initialize()
+    except Exception as e:  # noqa: BLE001 - keep the old list; the open will say why
+        log.debug("PortAudio re-initialisation failed: %s", _one_line(e))
 
 
 def _describe(dev: int | None, kind: str) -> str:
@@ -578,12 +631,15 @@ def play(wav: np.ndarray, device: int | str | None = None,
             raise sd.CallbackStop
         state["pos"] = pos + n
 
+    native: list[str] = []
     try:
-        stream = sd.OutputStream(device=dev, samplerate=float(sample_rate), channels=1,
-                                 dtype="float32", callback=callback, finished_callback=done.set)
+        with native_stderr(native):
+            stream = sd.OutputStream(device=dev, samplerate=float(sample_rate), channels=1,
+                                     dtype="float32", callback=callback,
+                                     finished_callback=done.set)
     except Exception as e:
         raise AudioIOError(f"cannot open output device {_describe(dev, 'output')} at "
-                           f"{sample_rate} Hz: {_one_line(e)}") from e
+                           f"{sample_rate} Hz: {_cause(native, e)}") from e
     duration = x.shape[0] / float(sample_rate)
     with stream:
         if not done.wait(timeout=duration + 10.0):

@@ -226,11 +226,15 @@ def _close_quietly(stream: Any) -> None:
 
 
 def run_live(device: str | None, rx: Any, out: Output, stop: StopFlag, gain: float,
-             open_stream: Any = None) -> None:
+             open_stream: Any = None, refresh: bool = True) -> None:
     """Capture until stopped. ``open_stream(device, ring)`` (tests) returns a
-    started-able stream; default audio_io.open_input_stream."""
+    started-able stream; default audio_io.open_input_stream. ``refresh``: re-scan
+    PortAudio's devices before reopening a lost one (False while another stream,
+    the ACK speaker, may be open)."""
     if open_stream is None:
         def open_stream(dev, ring):
+            if opens > 1 and refresh:
+                audio_io.refresh_devices()     # a re-plugged USB mic gets a new index
             idx = audio_io.find_device(dev, kind="input") if dev else None
             return audio_io.open_input_stream(idx, SR, blocksize=int(CHUNK_S * SR), ring=ring)
     ring = audio_io.RingBuffer(int(RING_S * SR))
@@ -238,12 +242,14 @@ def run_live(device: str | None, rx: Any, out: Output, stop: StopFlag, gain: flo
     stream = None
     backoff = BACKOFF_MIN_S
     lost_at: float | None = None
+    opens = 0                  # attempts so far: every retry re-scans the devices
     opened_at = last_data = 0.0
     seen = {"dropped": 0, "input_overflows": 0}
     while not stop.is_set():
         if stream is None:
             try:
                 ring.clear()
+                opens += 1
                 stream = open_stream(device, ring)
                 stream.start()
             except Exception as e:  # AudioIOError, PortAudioError, ...
@@ -385,7 +391,7 @@ def _main(argv: list[str] | None) -> int:
             if wav is not None:
                 run_file(wav, rx, out, stop, a.input_gain)
             else:
-                run_live(a.device, rx, out, stop, a.input_gain)
+                run_live(a.device, rx, out, stop, a.input_gain, refresh=speaker is None)
         finally:
             out.close()
             if speaker is not None:

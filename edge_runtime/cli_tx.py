@@ -149,6 +149,8 @@ def _main(argv: list[str] | None) -> int:
             except CliError as e:
                 where = f"message {i + 1}: " if len(a.text) > 1 else ""
                 raise CliError(f"{where}{one_line(e)}") from e
+    if a.out is not None:
+        audio_io.check_writable(a.out)          # before the models load and the synthesis
     device = None
     if a.out is None and a.device:
         device = audio_io.find_device(a.device, kind="output")

@@ -10,6 +10,8 @@ dropped silently.
 """
 from __future__ import annotations
 
+import difflib
+import re
 import unicodedata
 from typing import Iterable, Sequence
 
@@ -48,6 +50,17 @@ class VocabError(ValueError):
     """Text that cannot be expressed in the vocabulary."""
 
 
+# `<WORD>` that looks like a command but is none: reported as an unknown
+# command (with the nearest ones), not as the characters '<' and '>'.
+_COMMAND_LIKE = re.compile(r"<([A-Za-z][A-Za-z0-9_]{0,15})>")
+
+
+def nearest_commands(name: str, n: int = 3) -> list[str]:
+    """The commands whose names are closest to ``name`` (``FOO`` -> ``<FWD>`` ...)."""
+    close = difflib.get_close_matches(name.upper(), COMMANDS, n=n, cutoff=0.0)
+    return [f"<{c}>" for c in close]
+
+
 def _fold(ch: str) -> str:
     """Case-fold and strip accents from one character (may return '' or >1 chars)."""
     out = []
@@ -66,6 +79,7 @@ def encode(text: str, *, strict: bool = True) -> list[int]:
     """
     ids: list[int] = []
     bad: list[str] = []
+    unknown: list[str] = []
     i, n = 0, len(text)
     while i < n:
         ch = text[i]
@@ -76,6 +90,12 @@ def encode(text: str, *, strict: bool = True) -> list[int]:
                 if tid is not None:
                     ids.append(tid)
                     i = close + 1
+                    continue
+            if strict:
+                m = _COMMAND_LIKE.match(text, i)
+                if m:
+                    unknown.append(m.group(1))
+                    i = m.end()
                     continue
         if ch.isspace():
             if ids and ids[-1] != SPACE:
@@ -102,10 +122,21 @@ def encode(text: str, *, strict: bool = True) -> list[int]:
         i += 1
     while ids and ids[-1] == SPACE:
         ids.pop()
+    if unknown and strict:
+        parts = [f"<{u.upper()}> (nearest: {', '.join(nearest_commands(u))})"
+                 for u in dict.fromkeys(unknown)]
+        msg = f"unknown command{'s' if len(parts) > 1 else ''}: {'; '.join(parts)}"
+        if bad:
+            msg += "; and " + _bad_chars(bad)
+        raise VocabError(msg)
     if bad and strict:
-        shown = ", ".join(repr(c) for c in dict.fromkeys(bad))
-        raise VocabError(f"characters outside the Artoo vocabulary: {shown}")
+        raise VocabError(_bad_chars(bad))
     return ids
+
+
+def _bad_chars(bad: list[str]) -> str:
+    shown = ", ".join(repr(c) for c in dict.fromkeys(bad))
+    return f"characters outside the Artoo vocabulary: {shown}"
 
 
 def decode(ids: Iterable[int]) -> str:

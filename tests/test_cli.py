@@ -84,6 +84,9 @@ def test_help(mod):
     (["--fec", "4", "hi"], ["--fec"]),
     (["--key", "/no/such/key", "hi"], ["cannot read key file"]),
     (["x" * 2000], ["too long", "at most"]),
+    (["<FOO> go"], ["unknown command: <FOO>", "nearest: <FOLLOW>"]),
+    (["<stpo>"], ["unknown command: <STPO>", "nearest: <STOP>"]),
+    (["--out", "/nonexistent/dir/x.wav", "go"], ["the directory /nonexistent/dir does not exist"]),
 ])
 def test_tx_bad_usage(args, needles, tmp_path):
     assert_usage_error(run("-m", "edge_runtime.cli_tx", *args), "artoo-tx", *needles)

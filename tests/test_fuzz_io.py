@@ -79,7 +79,8 @@ def test_encode_strict_returns_valid_ids_or_vocab_error(text):
     try:
         ids = vocab.encode(text)
     except vocab.VocabError as e:
-        assert str(e).startswith("characters outside the Artoo vocabulary: ")
+        assert str(e).startswith(("characters outside the Artoo vocabulary: ",
+                                  "unknown command"))
         assert "\n" not in str(e).replace("'\\n'", "")
         with pytest.raises(vocab.VocabError):   # deterministic
             vocab.encode(text)
