@@ -12,24 +12,31 @@ EnvironmentFile cannot express without a second quoting layer, and systemd 252
 (Debian 12) has no restart backoff of its own (RestartSteps= needs 254). The
 wrapper therefore
 
-* turns the TOML into command-line flags (only the settings that are set; a
-  flag that the installed CLI does not have is skipped with a warning, so a
-  config never stops the service from starting);
+* checks the TOML first: bad syntax, an unknown key or a wrong type is a
+  usage error, reported as one line naming the file, the key and what it
+  expects, exit status 2 (the units say RestartPreventExitStatus=2, so systemd
+  does not restart into the same error; rx exits before its backoff);
+* turns it into command-line flags (only the settings that are set; a flag
+  that the installed CLI does not have is skipped with a warning, so a newer
+  config never stops an older runtime from starting);
 * rx: backs off between crash restarts (2, 4, 8 ... 60 s on top of
   RestartSec=), e.g. while the USB microphone is unplugged, and resets once the
   receiver has run for a minute;
 * tx: holds an exclusive lock while transmitting, so two connections to
   /run/artoo/tx.sock never play over each other.
 
-`artoo-service rx --print-argv` prints the command it would run and exits.
+`artoo-service rx --print-argv` checks the config, prints the command it would
+run and exits (0, or 2 with the error).
 Standard library only (tomllib: Python >= 3.11, as on Debian 12).
 """
 from __future__ import annotations
 
 import argparse
+import difflib
 import fcntl
 import importlib.util
 import json
+import math
 import os
 import shlex
 import shutil
@@ -59,17 +66,169 @@ def log(msg: str) -> None:
     print(f"artoo-service: {msg}", file=sys.stderr, flush=True)
 
 
+# --- config validation --------------------------------------------------------
+
+EXIT_USAGE = 2  # a malformed config; RestartPreventExitStatus=2 in both units
+
+
+class ConfigError(Exception):
+    """A malformed config file: the one-line message, the service exits 2."""
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)  # TOML true is no id
+
+
+def _is_number(v) -> bool:
+    return (isinstance(v, (int, float)) and not isinstance(v, bool)
+            and math.isfinite(v))
+
+
+def _robot_id(hi: int):
+    return lambda v: _is_int(v) and 0 <= v <= hi
+
+
+def _gain(v) -> bool:
+    if isinstance(v, str):  # decibels, as `artoo-rx --input-gain 6dB`
+        t = v.strip().lower().replace(" ", "")
+        try:
+            return t.endswith("db") and math.isfinite(float(t[:-2]))
+        except ValueError:
+            return False
+    return _is_number(v) and v > 0
+
+
+def _args(v) -> bool:
+    if isinstance(v, str):  # one string: split like a shell command line
+        try:
+            shlex.split(v)
+        except ValueError:  # an unbalanced quote
+            return False
+        return True
+    return isinstance(v, list) and all(isinstance(a, str) for a in v)
+
+
+# Every key artoo-service reads: (check, what it expects). "" means "not set"
+# for every key (the CLI's default applies), so the checks never see it.
+SCHEMA = {
+    "device": (lambda v: isinstance(v, str) or (_is_int(v) and v >= 0),
+               'a device name substring such as "usb" or "hw:2,0" (a string), '
+               'or a PortAudio device index'),
+    "id": (_robot_id(63), 'a robot id 0..63 (an integer), or "" for none'),
+    "key": (lambda v: isinstance(v, str),
+            'the path of the key file (a string such as "/etc/artoo/key"), or "" for none'),
+    "models_dir": (lambda v: isinstance(v, str), "a directory (a string)"),
+    "accept_from": (lambda v: isinstance(v, list) and all(_robot_id(63)(x) for x in v),
+                    'a list of robot ids 0..63 such as [1, 5], or [] / "" for anyone'),
+    "input_gain": (_gain, 'a number > 0 (1.0 = unchanged), or decibels as a string such as "6dB"'),
+    "output": (lambda v: isinstance(v, str) and v.lower() in ("json", "text"), '"json" or "text"'),
+    "exec": (lambda v: isinstance(v, str), 'a command line (a string), or "" for no hook'),
+    "ack": (lambda v: isinstance(v, bool), "true or false"),
+    "extra_args": (_args, 'a list of strings such as ["--threads", "2"], or one string '
+                          "split like a shell command line (balanced quotes)"),
+    "fec": (lambda v: _is_int(v) and v in (1, 2, 3), "1, 2 or 3"),
+    "to": (_robot_id(62), 'a robot id 0..62 (an integer), or "" for broadcast'),
+    "reliable": (lambda v: isinstance(v, bool), "true or false"),
+    "volume": (lambda v: _is_number(v) and 0.0 <= v <= 1.0, "a number 0.0..1.0"),
+}
+_SHARED = ("device", "id", "key", "models_dir", "extra_args")
+SECTION_KEYS = {
+    "rx": _SHARED + ("accept_from", "input_gain", "output", "exec", "ack"),
+    "tx": _SHARED + ("fec", "to", "reliable", "volume"),
+}
+# Top-level settings apply to both directions, so any key may stand there.
+TOP_KEYS = tuple(SCHEMA)
+
+
+def _show(v, limit: int = 60) -> str:
+    """A value as TOML spells it, on one line."""
+    if isinstance(v, bool):
+        text = "true" if v else "false"
+    elif isinstance(v, str):
+        text = json.dumps(v, ensure_ascii=False)
+    elif isinstance(v, list):
+        text = "[" + ", ".join(_show(x, limit) for x in v) + "]"
+    elif isinstance(v, dict):
+        text = "a table"
+    else:
+        text = str(v)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _unknown(where: str, key: str) -> ConfigError:
+    """Unknown key `key` in [where] ("" = the top level), with the nearest valid one."""
+    if where:
+        valid = SECTION_KEYS[where]
+        shown = f"[{where}] keys are: " + ", ".join(sorted(valid))
+    else:
+        valid = TOP_KEYS + tuple(SECTION_KEYS)
+        shown = ("top-level keys are: " + ", ".join(sorted(TOP_KEYS))
+                 + " and the tables " + ", ".join(f"[{t}]" for t in SECTION_KEYS))
+    msg = f"unknown key {where + '.' if where else ''}{key}"
+    other = [t for t, keys in SECTION_KEYS.items() if key in keys and t != where]
+    near = difflib.get_close_matches(key, valid, n=1, cutoff=0.6)
+    if other:
+        msg += f" (it belongs in [{other[0]}])"
+    elif near:
+        msg += f" (did you mean {where + '.' if where else ''}{near[0]}?)"
+    return ConfigError(f"{msg}; {shown}")
+
+
+def _check_value(name: str, key: str, value) -> None:
+    if isinstance(value, str) and value == "":
+        return  # unset
+    check, expected = SCHEMA[key]
+    if not check(value):
+        raise ConfigError(f"{name}: expected {expected}, got {_show(value)}")
+
+
+def validate_config(cfg: dict) -> None:
+    """Raise ConfigError for the first unknown key or wrong value, in file order."""
+    for key, value in cfg.items():
+        if key in SECTION_KEYS:
+            if not isinstance(value, dict):
+                raise ConfigError(f"{key}: expected a table ([{key}] section), got {_show(value)}")
+            for sub, subvalue in value.items():
+                if sub not in SECTION_KEYS[key]:
+                    raise _unknown(key, sub)
+                _check_value(f"{key}.{sub}", sub, subvalue)
+        elif key in SCHEMA:
+            _check_value(key, key, value)
+        else:
+            raise _unknown("", key)
+
+
 def load_config(path: str) -> dict:
+    """The parsed and validated config ({} if the file does not exist).
+    Raises ConfigError, its message starting with the path."""
     try:
         import tomllib  # Python >= 3.11
     except ModuleNotFoundError:  # pragma: no cover - Debian 12 has 3.11
         import tomli as tomllib  # type: ignore[no-redef]
     try:
         with open(path, "rb") as fh:
-            return tomllib.load(fh)
+            data = fh.read()
     except FileNotFoundError:
         log(f"{path} not found; using built-in defaults")
         return {}
+    except OSError as exc:  # a directory, no permission
+        raise ConfigError(f"{path}: cannot read it: {exc.strerror or exc}") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data[: exc.start].count(b"\n") + 1
+        raise ConfigError(f"{path}: not UTF-8 text (byte 0x{data[exc.start]:02x} at line {line}); "
+                          "TOML files must be UTF-8") from None
+    try:
+        cfg = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        detail = " ".join(str(exc).split())
+        raise ConfigError(f"{path}: not valid TOML: {detail}") from None
+    try:
+        validate_config(cfg)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    return cfg
 
 
 def setting(cfg: dict, tool: str, key: str, default=None):
@@ -124,7 +283,7 @@ def build_argv(tool: str, cfg: dict, prefix: str) -> list[str]:
         argv += [flag, str(models)]
 
     device = setting(cfg, tool, "device")
-    if device:
+    if device is not None:  # device = 0 is PortAudio index 0
         argv += ["--device", str(device)]
 
     for key, candidates in VALUE_FLAGS[tool].items():
@@ -137,6 +296,8 @@ def build_argv(tool: str, cfg: dict, prefix: str) -> list[str]:
                 f"ignoring {key} = {value!r}")
             continue
         if isinstance(value, list):       # accept_from = [1, 5]
+            if not value:
+                continue                  # accept_from = []: anyone
             value = ",".join(str(v) for v in value)
         argv += [flag, str(value)]
 
@@ -225,6 +386,13 @@ def run_rx(argv: list[str], env: dict) -> int:
     if rc < 0:
         log(f"artoo-rx killed by signal {-rc}")
         return 128 - rc
+    if rc == EXIT_USAGE:
+        # artoo-rx also exits 2 when its --device is not there (yet), e.g. the
+        # USB microphone at boot: that must stay restartable, so only the
+        # wrapper's own config errors leave with 2 (RestartPreventExitStatus=2).
+        log("artoo-rx exited with status 2 (a usage error, or the audio device "
+            "is missing); restarting")
+        return 1
     return rc
 
 
@@ -249,7 +417,13 @@ def main(args: list[str] | None = None) -> int:
     ap.add_argument("--print-argv", action="store_true", help="print the command and exit")
     ns = ap.parse_args(args)
 
-    cfg = load_config(ns.config)
+    # Before anything else (rx: before the restart backoff): a malformed config
+    # is a usage error, one line for the journal, exit 2.
+    try:
+        cfg = load_config(ns.config)
+    except ConfigError as exc:
+        log(f"error: {exc}")
+        return EXIT_USAGE
     argv = build_argv(ns.tool, cfg, ns.prefix)
     env = dict(os.environ)
     env.setdefault("PYTHONUNBUFFERED", "1")

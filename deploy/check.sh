@@ -4,13 +4,19 @@
 #   1. shellcheck deploy/*.sh (installs shellcheck with apt-get when missing)
 #   2. deploy/install.sh --dry-run (install, --with-tx, --uninstall) exits 0,
 #      and a 32-bit ARM system is refused
-#   3. systemd-analyze verify on the rendered units (when systemd-analyze exists)
+#   3. systemd-analyze verify on the rendered units, and their sandbox:
+#      `systemd-analyze security --offline=true` must score each service
+#      <= SECURITY_MAX (when systemd-analyze exists; --offline needs >= 250)
 #   4. the edge dependencies resolve as aarch64 (or pure-Python) wheels for
 #      CPython 3.11 (Bookworm) and 3.13 (Trixie): needs network to PyPI
 #
 # Environment: PYTHON (default python3) runs pip; ARTOO_CHECK_PYTHONS
 # (default "3.11 3.13") the target versions; ARTOO_CHECK_OFFLINE=1 skips step 4.
 set -euo pipefail
+
+# The highest acceptable `systemd-analyze security` exposure score (0.0 best,
+# 10.0 worst) for artoo-rx.service and artoo-tx@.service.
+SECURITY_MAX=3.0
 
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 PYTHON=${PYTHON:-python3}
@@ -111,9 +117,34 @@ if command -v systemd-analyze >/dev/null 2>&1; then
         sed 's/^/    /' "$verify_log"
         fail "systemd-analyze verify (rc $rc)"
     fi
+
+    # The sandbox: the overall exposure of each service, from the line
+    # "-> Overall exposure level for artoo-rx.service: 1.1 OK :-)".
+    sd_version=$(systemd-analyze --version | sed -n '1s/^systemd \([0-9]*\).*/\1/p')
+    if ((${sd_version:-0} < 250)); then
+        echo "systemd-analyze ${sd_version:-?} has no security --offline (needs 250); sandbox score skipped"
+        SUMMARY+=("skip  systemd-analyze security (systemd ${sd_version:-?} < 250)")
+    else
+        for u in artoo-rx.service artoo-tx@0.service; do
+            sec_log=$WORK/security-$u.log
+            rc=0
+            systemd-analyze security --offline=true --no-pager "$WORK/units/$u" >"$sec_log" 2>&1 || rc=$?
+            score=$(sed -n 's/.*Overall exposure level for [^:]*: \([0-9][0-9.]*\) .*/\1/p' "$sec_log" | tail -n 1)
+            if ((rc != 0)) || [[ -z $score ]]; then
+                sed 's/^/    /' "$sec_log"
+                fail "systemd-analyze security $u: no score (rc $rc)"
+            elif awk -v s="$score" -v max="$SECURITY_MAX" 'BEGIN { exit !(s > max) }'; then
+                grep -F '✗' "$sec_log" | sed 's/^/    /' || true
+                fail "systemd-analyze security ${u/@0/@}: $score > $SECURITY_MAX"
+            else
+                ok "systemd-analyze security ${u/@0/@}: $score (<= $SECURITY_MAX)"
+            fi
+        done
+    fi
 else
     echo "systemd-analyze not found; skipped"
     SUMMARY+=("skip  systemd-analyze verify (not installed)")
+    SUMMARY+=("skip  systemd-analyze security (not installed)")
 fi
 
 # --- 4. aarch64 wheels -------------------------------------------------------

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -103,7 +104,8 @@ def test_render_units(tmp_path):
     assert "SupplementaryGroups=audio" in rx and "RestartSec=" in rx
     sock = (tmp_path / "artoo-tx.socket").read_text()
     assert "ListenStream=/run/artoo/tx.sock" in sock and "Accept=yes" in sock
-    assert "@" not in rx.replace("artoo-tx@", "")
+    for unit in tmp_path.iterdir():  # every @PLACEHOLDER@ is filled in
+        assert not re.search(r"@[A-Z_]+@", unit.read_text()), unit.name
 
 
 def test_shellcheck():
@@ -190,6 +192,9 @@ def test_wrapper_rx_backoff(tmp_path, monkeypatch):
     assert w.run_rx([sys.executable, "-c", "pass"], dict(os.environ)) == 0
     assert w._read_failures(tmp_path / "rx-backoff.json") == 0
     assert w.run_rx([str(tmp_path / "missing")], dict(os.environ)) == 127
+    # artoo-rx exits 2 for a missing --device too (the USB mic at boot): that
+    # must not hit RestartPreventExitStatus=2, which is for config errors only
+    assert w.run_rx([sys.executable, "-c", "raise SystemExit(2)"], dict(os.environ)) == 1
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="flock + exec")
@@ -211,3 +216,208 @@ def test_wrapper_tx_serialises(tmp_path):
     assert [p.wait(timeout=20) for p in procs] == [0, 0]
     events = [line.split() for line in log.read_text().splitlines()]
     assert [e[0] for e in events] == ["start", "end", "start", "end"]
+
+
+# --- the sandbox (systemd-analyze security) -----------------------------------
+
+SECURITY_MAX = 3.0  # as SECURITY_MAX in deploy/check.sh
+
+
+def _systemd_version() -> int:
+    exe = shutil.which("systemd-analyze")
+    if exe is None:
+        return 0
+    r = subprocess.run([exe, "--version"], capture_output=True, text=True)
+    first = (r.stdout.split() or ["", "0"])
+    return int(first[1]) if len(first) > 1 and first[1].isdigit() else 0
+
+
+@needs_bash
+def test_units_sandbox_score(tmp_path):
+    """Both services score <= SECURITY_MAX in `systemd-analyze security --offline`."""
+    if shutil.which("systemd-analyze") is None:
+        pytest.skip("systemd-analyze not found")
+    if _systemd_version() < 250:
+        pytest.skip("systemd-analyze security --offline needs systemd >= 250")
+    r = install("--prefix", "/opt/artoo", "--render-units", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    (tmp_path / "artoo-tx@0.service").write_text((tmp_path / "artoo-tx@.service").read_text())
+    for unit in ("artoo-rx.service", "artoo-tx@0.service"):
+        out = subprocess.run(
+            ["systemd-analyze", "security", "--offline=true", "--no-pager", str(tmp_path / unit)],
+            capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0, out.stdout + out.stderr
+        scores = re.findall(r"Overall exposure level for [^:]*: ([0-9.]+)", out.stdout)
+        assert scores, out.stdout + out.stderr
+        score = float(scores[-1])
+        assert score <= SECURITY_MAX, f"{unit}: {score}\n" + "\n".join(
+            line for line in out.stdout.splitlines() if line.startswith("✗"))
+
+
+@needs_bash
+def test_units_hardening_contract(tmp_path):
+    """What the services need survives the sandbox, and a config error is final."""
+    r = install("--prefix", "/opt/artoo", "--render-units", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    for unit in ("artoo-rx.service", "artoo-tx@.service"):
+        lines = [line.strip() for line in (tmp_path / unit).read_text().splitlines()
+                 if line.strip() and not line.lstrip().startswith("#")]
+        assert "RestartPreventExitStatus=2" in lines, unit
+        assert "SupplementaryGroups=audio" in lines, unit          # /dev/snd is group audio
+        assert "DeviceAllow=char-alsa rw" in lines and "DevicePolicy=closed" in lines, unit
+        assert "StateDirectory=artoo" in lines and "ProtectSystem=strict" in lines, unit
+        assert "RestrictAddressFamilies=AF_UNIX" in lines, unit
+        assert not any(line.startswith(("PrivateDevices=", "MemoryDenyWriteExecute=",
+                                        "PrivateUsers=", "ProcSubset="))
+                       for line in lines), unit
+    tx = (tmp_path / "artoo-tx@.service").read_text()
+    assert "StandardInput=socket" in tx and "StandardOutput=socket" in tx
+
+
+# --- config validation: a malformed config is a usage error (exit 2) ----------
+
+def _service(tmp_path, tool: str, config: Path, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(WRAPPER), tool, "--print-argv", "--config", str(config),
+         "--prefix", str(tmp_path), *extra],
+        capture_output=True, text=True, timeout=30,
+        env=dict(os.environ, STATE_DIRECTORY=str(tmp_path)))
+
+
+BAD_CONFIGS = [
+    # (id, file content, text the message must contain)
+    ("syntax", b'device = "usb"\n[rx\n', "not valid TOML"),
+    ("syntax-value", b"id = 3 4\n", "line 1"),
+    ("not-utf8", b'# comment\ndevice = "\xff\xfeusb"\n', "not UTF-8"),
+    ("extra-args-int", b"[rx]\nextra_args = 5\n", "rx.extra_args: expected a list of strings"),
+    ("extra-args-item", b'[tx]\nextra_args = ["--threads", 2]\n', "tx.extra_args: expected"),
+    ("extra-args-quote", b'[rx]\nextra_args = "--x \\"open"\n', "rx.extra_args: expected"),
+    ("device-bool", b"device = true\n", "device: expected a device name"),
+    ("rx-device-list", b'[rx]\ndevice = ["usb"]\n', "rx.device: expected"),
+    ("rx-not-table", b'rx = "oops"\n', "rx: expected a table"),
+    ("unknown-top", b'devcie = "usb"\n', "unknown key devcie (did you mean device?)"),
+    ("unknown-rx", b'[rx]\ndevcie = "usb"\n', "unknown key rx.devcie (did you mean rx.device?)"),
+    ("wrong-table", b"[rx]\nvolume = 0.5\n", "unknown key rx.volume (it belongs in [tx])"),
+    ("unknown-table", b"[rxx]\ngain = 1\n", "unknown key rxx (did you mean rx?)"),
+    ("id-range", b"id = 64\n", "id: expected a robot id 0..63"),
+    ("id-bool", b"id = true\n", "id: expected a robot id 0..63"),
+    ("id-string", b'id = "3"\n', "id: expected a robot id 0..63"),
+    ("to-range", b"[tx]\nto = 63\n", "tx.to: expected a robot id 0..62"),
+    ("fec-range", b"[tx]\nfec = 4\n", "tx.fec: expected 1, 2 or 3"),
+    ("fec-float", b"[tx]\nfec = 2.0\n", "tx.fec: expected 1, 2 or 3"),
+    ("volume-range", b"[tx]\nvolume = 1.5\n", "tx.volume: expected a number 0.0..1.0"),
+    ("volume-nan", b"[tx]\nvolume = nan\n", "tx.volume: expected a number 0.0..1.0"),
+    ("gain-zero", b"[rx]\ninput_gain = 0\n", "rx.input_gain: expected a number > 0"),
+    ("gain-word", b'[rx]\ninput_gain = "loud"\n', "rx.input_gain: expected"),
+    ("accept-from-item", b'[rx]\naccept_from = [1, "x"]\n',
+     "rx.accept_from: expected a list of robot ids"),
+    ("accept-from-range", b"[rx]\naccept_from = [64]\n", "rx.accept_from: expected"),
+    ("accept-from-int", b"[rx]\naccept_from = 5\n", "rx.accept_from: expected"),
+    ("output", b'[rx]\noutput = "xml"\n', 'rx.output: expected "json" or "text"'),
+    ("ack-string", b'[rx]\nack = "yes"\n', "rx.ack: expected true or false"),
+    ("reliable-int", b"[tx]\nreliable = 1\n", "tx.reliable: expected true or false"),
+    ("exec-list", b'[rx]\nexec = ["/bin/hook"]\n', "rx.exec: expected a command line"),
+    ("key-int", b"key = 5\n", "key: expected the path of the key file"),
+]
+
+
+@needs_tomllib
+@pytest.mark.parametrize("content,expect", [c[1:] for c in BAD_CONFIGS],
+                         ids=[c[0] for c in BAD_CONFIGS])
+def test_config_error_is_usage_error(tmp_path, content, expect):
+    cfg = tmp_path / "artoo.toml"
+    cfg.write_bytes(content)
+    for tool in ("rx", "tx"):  # the whole file is checked, whichever service reads it
+        r = _service(tmp_path, tool, cfg)
+        assert r.returncode == 2, (tool, r.stdout, r.stderr)
+        assert r.stdout == ""
+        lines = r.stderr.splitlines()
+        assert len(lines) == 1, r.stderr            # one line, no traceback
+        assert lines[0].startswith(f"artoo-service: error: {cfg}: "), lines[0]
+        assert expect in lines[0], lines[0]
+
+
+@needs_tomllib
+def test_config_unknown_key_lists_valid_keys(tmp_path):
+    cfg = tmp_path / "artoo.toml"
+    cfg.write_text('[tx]\nvolumn = 0.5\n')
+    r = _service(tmp_path, "tx", cfg)
+    assert r.returncode == 2
+    assert "unknown key tx.volumn (did you mean tx.volume?)" in r.stderr
+    assert ("[tx] keys are: device, extra_args, fec, id, key, models_dir, reliable, to, volume"
+            in r.stderr)
+
+
+@needs_tomllib
+def test_config_unreadable(tmp_path):
+    r = _service(tmp_path, "rx", tmp_path)  # a directory
+    assert r.returncode == 2 and len(r.stderr.splitlines()) == 1, r.stderr
+    assert f"{tmp_path}: cannot read it" in r.stderr
+    r = _service(tmp_path, "rx", tmp_path / "missing.toml")  # absent: built-in defaults
+    assert r.returncode == 0, r.stderr
+    assert "not found; using built-in defaults" in r.stderr
+
+
+@needs_tomllib
+def test_default_config_is_valid(tmp_path):
+    for tool in ("rx", "tx"):
+        r = _service(tmp_path, tool, DEPLOY / "artoo.toml")
+        assert r.returncode == 0, r.stderr
+        assert "error" not in r.stderr
+    w = _wrapper()
+    cfg = w.load_config(str(DEPLOY / "artoo.toml"))
+    # every key the shipped config documents is one the wrapper knows
+    assert set(cfg) - {"rx", "tx"} <= set(w.TOP_KEYS)
+    for tool in ("rx", "tx"):
+        assert set(cfg[tool]) <= set(w.SECTION_KEYS[tool])
+    # and every key the wrapper knows is documented there (models_dir as a comment)
+    text = (DEPLOY / "artoo.toml").read_text()
+    for key in w.SCHEMA:
+        assert re.search(rf"^#? ?{key} = ", text, re.M), key
+
+
+@needs_tomllib
+def test_config_valid_variants(tmp_path):
+    cfg = tmp_path / "artoo.toml"
+    cfg.write_text(textwrap.dedent("""\
+        device = 0
+        id = 7
+        key = ""
+        [rx]
+        accept_from = []
+        input_gain = "6dB"
+        output = "TEXT"
+        ack = ""
+        extra_args = "--threads 2 --show-invalid"
+        [tx]
+        fec = 3
+        to = 62
+        volume = 1
+        reliable = false
+        extra_args = ["--gap", "0.2"]
+    """))
+    r = _service(tmp_path, "rx", cfg)
+    assert r.returncode == 0, r.stderr
+    assert "--device 0" in r.stdout and "--id 7" in r.stdout
+    assert "--accept-from" not in r.stdout and "--json" not in r.stdout
+    assert r.stdout.rstrip().endswith("--threads 2 --show-invalid")
+    r = _service(tmp_path, "tx", cfg)
+    assert r.returncode == 0, r.stderr
+    assert "--fec 3" in r.stdout and "--to 62" in r.stdout and "--gap 0.2" in r.stdout
+
+
+@needs_tomllib
+def test_config_error_before_rx_backoff(tmp_path, monkeypatch):
+    """A config error exits 2 at once: no backoff sleep, no restart bookkeeping."""
+    w = _wrapper()
+    state = tmp_path / "rx-backoff.json"
+    state.write_text('{"failures": 5, "time": 0}')
+    monkeypatch.setenv("STATE_DIRECTORY", str(tmp_path))
+    monkeypatch.setattr(w.time, "sleep", lambda s: pytest.fail(f"slept {s} s"))
+    monkeypatch.setattr(w, "run_rx", lambda *a: pytest.fail("run_rx called"))
+    monkeypatch.setattr(w, "run_tx", lambda *a: pytest.fail("run_tx called"))
+    cfg = tmp_path / "artoo.toml"
+    cfg.write_text("[rx]\ndevice = true\n")
+    for tool in ("rx", "tx"):
+        assert w.main([tool, "--config", str(cfg), "--prefix", str(tmp_path)]) == 2
+    assert w._read_failures(state) == 5
