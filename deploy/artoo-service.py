@@ -22,8 +22,10 @@ wrapper therefore
 * rx: backs off between crash restarts (2, 4, 8 ... 60 s on top of
   RestartSec=), e.g. while the USB microphone is unplugged, and resets once the
   receiver has run for a minute;
-* tx: holds an exclusive lock while transmitting, so two connections to
-  /run/artoo/tx.sock never play over each other.
+* tx: passes artoo-tx `--lock` (an exclusive lock held while playing each
+  message, so two connections to /run/artoo/tx.sock never play over each
+  other, and an idle one blocks nobody) and `--idle-timeout`, and lets at most
+  TX_SLOTS connections load the models at once.
 
 `artoo-service rx --print-argv` checks the config, prints the command it would
 run and exits (0, or 2 with the error).
@@ -50,6 +52,12 @@ DEFAULT_CONFIG = "/etc/artoo/artoo.toml"
 BACKOFF_BASE_S = 2.0
 BACKOFF_MAX_S = 60.0
 STABLE_AFTER_S = 60.0  # a run this long resets the backoff
+# Transmit: artoo-tx holds tx.lock only while it plays, so an idle connection
+# blocks nobody; after TX_IDLE_S without a line it ends. At most TX_SLOTS
+# connections load the models at once (about 100 MiB each: a Pi Zero 2W has
+# 512 MB); the others wait in this small wrapper.
+TX_IDLE_S = 5.0
+TX_SLOTS = 2
 
 # Config key -> (flag candidates, tool). The first candidate that appears in
 # the CLI's source is used; see _supported().
@@ -322,6 +330,8 @@ def build_argv(tool: str, cfg: dict, prefix: str) -> list[str]:
                 # the delivery result goes back to the socket client as a JSON line
                 argv += ["--reliable", "--listen", str(setting(cfg, "rx", "device") or "default"),
                          "--json"]
+        if _supported(source, ("--lock",)) and _supported(source, ("--idle-timeout",)):
+            argv += ["--lock", str(_state_dir() / "tx.lock"), "--idle-timeout", f"{TX_IDLE_S:g}"]
         argv.append("-")  # one message per line on stdin (the socket)
 
     extra = setting(cfg, tool, "extra_args", [])
@@ -396,14 +406,46 @@ def run_rx(argv: list[str], env: dict) -> int:
     return rc
 
 
+def _take_slot(state: Path, n: int) -> int | None:
+    """Wait for one of ``n`` slot locks; the fd (inherited by artoo-tx, so the
+    slot is held until it exits), or None if the files cannot be opened."""
+    fds = []
+    for i in range(n):
+        try:
+            fds.append(os.open(state / f"tx.slot{i}", os.O_CREAT | os.O_RDWR, 0o660))
+        except OSError as exc:
+            log(f"cannot open {state / f'tx.slot{i}'} ({exc})")
+    if not fds:
+        return None
+    while True:
+        for fd in fds:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                continue
+            for other in fds:
+                if other != fd:
+                    os.close(other)
+            return fd
+        time.sleep(0.05)
+
+
 def run_tx(argv: list[str], env: dict) -> int:
-    lock_path = _state_dir() / "tx.lock"
-    try:
-        fd = os.open(lock_path, os.O_CREAT | os.O_RDWR, 0o660)
-    except OSError as exc:
-        log(f"cannot open {lock_path} ({exc}); transmitting without the lock")
+    state = _state_dir()
+    if "--lock" in argv:
+        # artoo-tx locks the speaker per message; bound the concurrent starts
+        fd = _take_slot(state, TX_SLOTS)
     else:
-        fcntl.flock(fd, fcntl.LOCK_EX)  # wait for any other transmission
+        # an older artoo-tx: hold the speaker lock for the whole connection
+        lock_path = state / "tx.lock"
+        try:
+            fd = os.open(lock_path, os.O_CREAT | os.O_RDWR, 0o660)
+        except OSError as exc:
+            log(f"cannot open {lock_path} ({exc}); transmitting without the lock")
+            fd = None
+        else:
+            fcntl.flock(fd, fcntl.LOCK_EX)  # wait for any other transmission
+    if fd is not None:
         os.set_inheritable(fd, True)  # held by artoo-tx until it exits
     os.execve(argv[0], argv, env)
     return 127  # not reached

@@ -35,6 +35,8 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
+import select
 import sys
 import time
 from typing import Iterator
@@ -43,6 +45,7 @@ import numpy as np
 
 from . import audio_io
 from . import framing
+from .playlock import PlayLock
 from .cli_common import (ArgumentParser, CliError, add_common_args, add_link_args, load_bundle,
                          load_key, one_line, positive_float, robot_id, run_main, setup_logging)
 from .config import AUDIO
@@ -79,6 +82,13 @@ def build_parser() -> ArgumentParser:
                         "substring of its name, or its index")
     p.add_argument("--retries", type=int, default=3, metavar="N",
                    help="retransmissions after the first try, with --reliable (default 3)")
+    p.add_argument("--lock", metavar="FILE",
+                   help="hold an exclusive lock on FILE while playing each message, so that "
+                        "several artoo-tx on one speaker never play over each other (the "
+                        "transmit socket uses /var/lib/artoo/tx.lock)")
+    p.add_argument("--idle-timeout", type=positive_float("--idle-timeout", 0.001), default=None,
+                   metavar="S", help="with '-': stop reading standard input after S seconds "
+                                     "without a new line (default: until end of input)")
     p.add_argument("--json", action="store_true",
                    help="with --listen: one JSON status line per message on stdout")
     add_link_args(p)
@@ -107,15 +117,55 @@ def _encode(text: str, fec: int = framing.DEFAULT_LEVEL) -> list[int]:
         raise CliError(str(e)) from e
 
 
-def _messages(texts: list[str]) -> Iterator[tuple[str, str]]:
-    """(label, text) in command-line order; '-' expands to the lines of stdin,
-    read as they arrive (a socket connection may stay open)."""
+MAX_LINE_BYTES = 64 * 1024      # far above the longest message (a few thousand characters)
+
+
+def _stdin_lines(idle_s: float | None) -> Iterator[str]:
+    """The lines of stdin as they arrive (a socket connection may stay open),
+    ending after ``idle_s`` without a new line. A line longer than
+    MAX_LINE_BYTES is yielded cut short, so that it is reported as too long
+    and the reader never holds more than that."""
+    try:
+        fd = sys.stdin.fileno()
+    except (AttributeError, OSError, ValueError):   # not a real file (tests: StringIO)
+        yield from (line.rstrip("\r\n") for line in sys.stdin)
+        return
+    buf = b""
+    skipping = False
+    while True:
+        # select(), not epoll: it also takes a regular file (`artoo-tx - < f`)
+        if idle_s is not None and not select.select([fd], [], [], idle_s)[0]:
+            log.info("no input for %.1f s; done", idle_s)
+            break
+        data = os.read(fd, 65536)
+        if not data:
+            break
+        buf += data
+        while True:
+            nl = buf.find(b"\n")
+            if nl < 0:
+                break
+            line, buf = buf[:nl], buf[nl + 1:]
+            if skipping:
+                skipping = False
+                continue
+            yield line.decode("utf-8", "replace").rstrip("\r")
+        if len(buf) > MAX_LINE_BYTES and not skipping:
+            yield buf[:MAX_LINE_BYTES].decode("utf-8", "replace")   # too long: reported
+            buf, skipping = b"", True
+        elif skipping:
+            buf = b""
+    if buf and not skipping:
+        yield buf.decode("utf-8", "replace").rstrip("\r")
+
+
+def _messages(texts: list[str], idle_s: float | None = None) -> Iterator[tuple[str, str]]:
+    """(label, text) in command-line order; '-' expands to the lines of stdin."""
     for i, t in enumerate(texts):
         if t != "-":
             yield f"message {i + 1}", t
             continue
-        for n, line in enumerate(sys.stdin, 1):
-            line = line.rstrip("\r\n")
+        for n, line in enumerate(_stdin_lines(idle_s), 1):
             if line.strip():
                 yield f"stdin line {n}", line
 
@@ -141,6 +191,10 @@ def _main(argv: list[str] | None) -> int:
         p.error("--listen and --out exclude each other")
     if not 0 <= a.retries <= 20:
         p.error("--retries must be 0..20")
+    if a.idle_timeout is not None and "-" not in a.text:
+        p.error("--idle-timeout applies to '-' (standard input) only")
+    if a.lock is not None and a.out is not None:
+        p.error("--lock and --out exclude each other (nothing is played)")
     # Check every command-line message before sending anything.
     for i, t in enumerate(a.text):
         if t != "-":
@@ -157,15 +211,19 @@ def _main(argv: list[str] | None) -> int:
     from .transmitter import Transmitter
 
     key = load_key(a.key)
+    try:
+        lock = PlayLock(a.lock)
+    except OSError as e:
+        raise CliError(str(e)) from e
     if a.listen is not None:
-        return _send_listening(a, key)
+        return _send_listening(a, key, lock)
     tx = Transmitter(bundle=load_bundle(a.models, a.threads), gl_iters=a.gl_iters,
                      sender=0 if a.id is None else a.id, fec=a.fec, key=key)
     sr = tx.sample_rate
     gap = np.zeros(int(round(a.gap * sr)), np.float32)
     parts: list[np.ndarray] = []
     sent = bad = 0
-    for label, text in _messages(a.text):
+    for label, text in _messages(a.text, a.idle_timeout):
         try:
             ids = _encode(text, a.fec)
         except CliError as e:
@@ -183,7 +241,8 @@ def _main(argv: list[str] | None) -> int:
         else:
             if sent and a.gap > 0:
                 time.sleep(a.gap)
-            underflows = audio_io.play(wav, device=device, sample_rate=sr)
+            with lock:
+                underflows = audio_io.play(wav, device=device, sample_rate=sr)
             if underflows:
                 log.warning("%s: %d output underflow(s) during playback", label, underflows)
         sent += 1
@@ -201,7 +260,7 @@ def _main(argv: list[str] | None) -> int:
 EXIT_NO_ACK = 3
 
 
-def _send_listening(a: argparse.Namespace, key) -> int:
+def _send_listening(a: argparse.Namespace, key, lock: PlayLock) -> int:
     """--listen: every message through the link (listen-before-talk, ACKs)."""
     import json
 
@@ -210,10 +269,10 @@ def _send_listening(a: argparse.Namespace, key) -> int:
     audio_io.find_device(a.listen, kind="input")          # unknown device: exit 2
     link = Link(0 if a.id is None else a.id, mic=a.listen, speaker=a.device, key=key,
                 fec=a.fec, retries=a.retries, bundle=load_bundle(a.models, a.threads),
-                volume=a.volume, ack=False)
+                volume=a.volume, ack=False, play=lock.wrap(audio_io.play))
     failed = bad = sent = 0
     try:
-        for label, text in _messages(a.text):
+        for label, text in _messages(a.text, a.idle_timeout):
             try:
                 _encode(text, a.fec)
             except CliError as e:

@@ -592,7 +592,8 @@ class Link:
                  models: str | None = None, key: Any = None, fec: int = framing.DEFAULT_LEVEL,
                  ack: bool = True, retries: int = 3, accept_from: Sequence[int] | None = None,
                  timing: LinkTiming = LinkTiming(), bundle: Any = None, seq_store: Any = None,
-                 replay_state: str | None = None, volume: float = 1.0) -> None:
+                 replay_state: str | None = None, volume: float = 1.0,
+                 play: Any = None) -> None:
         from . import audio_io
         from .receiver import Receiver
         from .transmitter import Transmitter
@@ -607,7 +608,7 @@ class Link:
         rx = Receiver(bundle=bundle, my_id=id, accept_from=accept_from, key=key,
                       replay_state=replay_state)
         self.core = LinkCore(tx, rx, ack=ack, retries=retries, timing=timing)
-        self.speaker = Speaker(spk_idx, volume)
+        self.speaker = Speaker(spk_idx, volume, play=play)   # play: e.g. PlayLock.wrap
         self._lock = threading.Condition()
         self._inbox: deque[Any] = deque()
         self._stop = threading.Event()

@@ -87,6 +87,8 @@ def test_help(mod):
     (["<FOO> go"], ["unknown command: <FOO>", "nearest: <FOLLOW>"]),
     (["<stpo>"], ["unknown command: <STPO>", "nearest: <STOP>"]),
     (["--out", "/nonexistent/dir/x.wav", "go"], ["the directory /nonexistent/dir does not exist"]),
+    (["--idle-timeout", "1", "go"], ["--idle-timeout", "standard input"]),
+    (["--lock", "/tmp/l", "--out", "x.wav", "go"], ["--lock", "--out"]),
 ])
 def test_tx_bad_usage(args, needles, tmp_path):
     assert_usage_error(run("-m", "edge_runtime.cli_tx", *args), "artoo-tx", *needles)
