@@ -785,8 +785,12 @@ class Receiver:
             return self._ack(p, att, seg)
         key = (seg.sender, seg.seq % framing.SEQ_MOD)
         info = self._seg_info.pop(key, {})
+        # Forgotten as the reassembler forgets a partial message: after
+        # timeout_s without a segment (counting from its first segment would
+        # lose the start of a message longer than timeout_s).
         horizon = p.chirp_start - int(self.reassembler.timeout_s * SR)
-        info = {i: s for i, s in info.items() if s.chirp_start >= horizon}
+        if info and max(s.chirp_start for s in info.values()) < horizon:
+            info = {}
         info[seg.index] = _SegInfo(p.chirp_start, att.end, att.posteriors, self._snr_db(p, att.end))
         self._seg_info[key] = info
         while len(self._seg_info) > 64:

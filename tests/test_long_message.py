@@ -36,3 +36,7 @@ def test_1500_character_message_round_trips(tmp_path):
     assert len(valid) == 1, [m["text"][:40] for m in msgs]
     assert valid[0]["text"] == vocab.decode(vocab.encode(text))
     assert valid[0]["segments"] >= 30
+    # start_s is the first segment's chirp (just after the lead silence), even
+    # though the message is longer on the air than the 60 s reassembly window
+    assert valid[0]["end_s"] - valid[0]["start_s"] > 60
+    assert 0.0 <= valid[0]["start_s"] < 0.5
