@@ -22,7 +22,7 @@ import math
 import os
 import threading
 from functools import lru_cache
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 import soundfile as sf
@@ -132,9 +132,21 @@ def _resample_1d(x: np.ndarray, sr_in: int, sr_out: int) -> np.ndarray:
     n_blocks = max(1, -(-n_in // core_in))
     xpad = np.zeros(2 * margin + n_blocks * core_in, dtype=np.float32)
     xpad[margin: margin + n_in] = x
+    out = _filter_blocks(xpad, n_blocks, sr_in, sr_out, q_seg, q_margin)
+    return out[:n_out]
+
+
+def _filter_blocks(xpad: np.ndarray, n_blocks: int, sr_in: int, sr_out: int,
+                   q_seg: int, q_margin: int) -> np.ndarray:
+    """The cores of ``n_blocks`` overlapping segments of ``xpad`` (which starts
+    with the left margin), resampled."""
+    up, down, _, _ = _resample_plan(sr_in, sr_out)
+    q_core = q_seg - 2 * q_margin
+    seg_in, seg_out = down * q_seg, up * q_seg
+    core_in, core_out, margin_out = down * q_core, up * q_core, up * q_margin
     H = _filter_spectrum(sr_in, sr_out, seg_in, seg_out)
     n_bins = H.shape[0]
-    segs = np.lib.stride_tricks.sliding_window_view(xpad, seg_in)[::core_in]
+    segs = np.lib.stride_tricks.sliding_window_view(xpad, seg_in)[::core_in][:n_blocks]
     out = np.empty(n_blocks * core_out, dtype=np.float32)
     per_batch = max(1, _BATCH_SAMPLES // seg_in)
     for b0 in range(0, n_blocks, per_batch):
@@ -144,7 +156,54 @@ def _resample_1d(x: np.ndarray, sr_in: int, sr_out: int) -> np.ndarray:
         y = np.fft.irfft(Y, n=seg_out, axis=-1)
         out[b0 * core_out: (b0 + X.shape[0]) * core_out] = (
             y[:, margin_out: margin_out + core_out].reshape(-1))
-    return out[:n_out]
+    return out
+
+
+class StreamResampler:
+    """:func:`resample` for audio that arrives in pieces, in bounded memory:
+    the same overlap-save blocks, each filtered once enough input is there.
+    The output is ``resample(whole)`` to within the block-seam error
+    (< -100 dB), and has the same length once :meth:`flush` is called."""
+
+    def __init__(self, sr_in: int, sr_out: int) -> None:
+        self.sr_in, self.sr_out = int(sr_in), int(sr_out)
+        self.up, self.down, margin, _ = _resample_plan(self.sr_in, self.sr_out)
+        self.q_margin = margin // self.down
+        want = max(4 * self.q_margin, -(-_BLOCK_TARGET // self.down))
+        self.q_seg = 1 << max(0, (want - 1).bit_length())
+        q_core = self.q_seg - 2 * self.q_margin
+        self.core_in = self.down * q_core
+        self.seg_in = self.down * self.q_seg
+        self._buf = np.zeros(margin, np.float32)          # the left margin
+        self.n_in = self.n_out = 0
+
+    def process(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, np.float32).reshape(-1)
+        self.n_in += x.shape[0]
+        self._buf = np.concatenate([self._buf, x])
+        n_blocks = max(0, (self._buf.shape[0] - self.seg_in) // self.core_in + 1)
+        return self._emit(n_blocks)
+
+    def flush(self) -> np.ndarray:
+        total = -(-self.n_in * self.up // self.down)
+        need = total - self.n_out
+        if need <= 0:
+            return np.zeros(0, np.float32)
+        core_out = self.core_in * self.up // self.down
+        n_blocks = -(-need // core_out)
+        pad = n_blocks * self.core_in + (self.seg_in - self.core_in) - self._buf.shape[0]
+        if pad > 0:
+            self._buf = np.concatenate([self._buf, np.zeros(pad, np.float32)])
+        return self._emit(n_blocks)[:need]
+
+    def _emit(self, n_blocks: int) -> np.ndarray:
+        if n_blocks <= 0:
+            return np.zeros(0, np.float32)
+        out = _filter_blocks(self._buf, n_blocks, self.sr_in, self.sr_out, self.q_seg,
+                             self.q_margin)
+        self._buf = self._buf[n_blocks * self.core_in:].copy()
+        self.n_out += out.shape[0]
+        return out
 
 
 def resample(x: np.ndarray, sr_in: int, sr_out: int) -> np.ndarray:
@@ -199,6 +258,94 @@ def _downmix(x: np.ndarray) -> np.ndarray:
 MIN_RATE, MAX_RATE = 1_000, 768_000
 
 
+# A header may claim anything; libsndfile sizes a whole-file read by it (a
+# 10 KB FLAC claiming 2**36 frames asked for 256 GiB). Even digital silence
+# does not compress below a few bytes per 4096-sample FLAC block, so more than
+# this many frames per byte of file is a lie.
+MAX_FRAMES_PER_BYTE = 2048
+MAX_CHANNELS = 64
+
+
+def _check_path(p: str) -> None:
+    if os.path.isdir(p):
+        raise AudioIOError(f"{p}: is a directory, not an audio file")
+    if not os.path.exists(p):
+        raise AudioIOError(f"{p}: audio file not found")
+    if not os.access(p, os.R_OK):
+        raise AudioIOError(f"{p}: permission denied")
+    if os.path.getsize(p) == 0:
+        raise AudioIOError(f"{p}: file is empty (0 bytes), not an audio file")
+
+
+def _open_checked(p: str) -> Any:
+    """sf.SoundFile(p) whose header is plausible (raises AudioIOError, having
+    allocated nothing for the audio)."""
+    _check_path(p)
+    try:
+        f = sf.SoundFile(p)
+    except _SF_ERRORS as e:
+        raise AudioIOError(f"{p}: cannot read as audio ({_sf_reason(e)})") from e
+    sr_in, ch, frames = int(f.samplerate), int(f.channels), int(f.frames)
+    why = None
+    if not 0 < ch <= MAX_CHANNELS or sr_in <= 0:
+        why = f"invalid audio header ({ch} channels, {sr_in} Hz)"
+    # Found by fuzzing: a header claiming 2**31-1 Hz made the resampler ask for
+    # a 34M-tap filter (MemoryError). Real recordings are 1 kHz..768 kHz.
+    elif not MIN_RATE <= sr_in <= MAX_RATE:
+        why = f"unsupported sample rate {sr_in} Hz (expected {MIN_RATE}..{MAX_RATE})"
+    elif f.seekable() and frames > MAX_FRAMES_PER_BYTE * max(1, os.path.getsize(p)):
+        why = (f"the header claims {frames} frames ({frames / sr_in / 3600:.0f} h), "
+               f"impossible for a {os.path.getsize(p)}-byte file")
+    if why is not None:
+        f.close()
+        raise AudioIOError(f"{p}: {why}")
+    return f
+
+
+def iter_audio(path: str | os.PathLike, sample_rate: int = AUDIO.sample_rate,
+               block_frames: int = 1 << 16) -> Iterator[np.ndarray]:
+    """The file as float32 mono blocks at ``sample_rate``, read and resampled a
+    block at a time: memory stays bounded whatever the file's length.
+    Same checks and errors as :func:`load_wav`, raised by this call (before
+    the first block) where the header is at fault, by the iteration where the
+    data is."""
+    p = os.fspath(path)
+    f = _open_checked(p)
+    log.info("%s: %.2f s of audio (header), %d Hz, %d channel(s)", p,
+             f.frames / f.samplerate, f.samplerate, f.channels)
+    return _blocks(p, f, sample_rate, block_frames)
+
+
+def _blocks(p: str, f: Any, sample_rate: int, block_frames: int) -> Iterator[np.ndarray]:
+    sr_in = int(f.samplerate)
+    rs = StreamResampler(sr_in, sample_rate) if sr_in != sample_rate else None
+    got = 0
+    try:
+        while True:
+            try:
+                data = f.read(block_frames, dtype="float32", always_2d=True)
+            except _SF_ERRORS as e:
+                raise AudioIOError(f"{p}: cannot read as audio after {got / sr_in:.1f} s "
+                                   f"({_sf_reason(e)})") from e
+            if data.shape[0] == 0:
+                break
+            got += data.shape[0]
+            mono = _downmix(data)
+            if not np.all(np.isfinite(mono)):
+                mono = np.nan_to_num(mono, nan=0.0, posinf=1.0, neginf=-1.0)
+            out = mono if rs is None else rs.process(mono)
+            if out.size:
+                yield np.ascontiguousarray(out, dtype=np.float32)
+        if got == 0:
+            raise AudioIOError(f"{p}: contains no audio (0 frames)")
+        if rs is not None:
+            tail = rs.flush()
+            if tail.size:
+                yield tail
+    finally:
+        f.close()
+
+
 def load_wav(path: str | os.PathLike, sample_rate: int = AUDIO.sample_rate) -> np.ndarray:
     """Read an audio file as float32 mono at ``sample_rate``.
 
@@ -208,28 +355,14 @@ def load_wav(path: str | os.PathLike, sample_rate: int = AUDIO.sample_rate) -> n
     an unreadable/corrupt file or a file without audio frames.
     """
     p = os.fspath(path)
-    if os.path.isdir(p):
-        raise AudioIOError(f"{p}: is a directory, not an audio file")
-    if not os.path.exists(p):
-        raise AudioIOError(f"{p}: audio file not found")
-    if not os.access(p, os.R_OK):
-        raise AudioIOError(f"{p}: permission denied")
-    if os.path.getsize(p) == 0:
-        raise AudioIOError(f"{p}: file is empty (0 bytes), not an audio file")
     try:
-        with sf.SoundFile(p) as f:
+        with _open_checked(p) as f:
             sr_in = int(f.samplerate)
             data = f.read(dtype="float32", always_2d=True)
     except _SF_ERRORS as e:
         raise AudioIOError(f"{p}: cannot read as audio ({_sf_reason(e)})") from e
     if data.shape[0] == 0:
         raise AudioIOError(f"{p}: contains no audio (0 frames)")
-    if data.shape[1] == 0 or sr_in <= 0:
-        raise AudioIOError(f"{p}: invalid audio header ({data.shape[1]} channels, {sr_in} Hz)")
-    # Found by fuzzing: a header claiming 2**31-1 Hz made the resampler ask for
-    # a 34M-tap filter (MemoryError). Real recordings are 1 kHz..768 kHz.
-    if not MIN_RATE <= sr_in <= MAX_RATE:
-        raise AudioIOError(f"{p}: unsupported sample rate {sr_in} Hz (expected {MIN_RATE}..{MAX_RATE})")
     mono = _downmix(data)
     if not np.all(np.isfinite(mono)):   # float files can carry NaN/inf; never pass them on
         mono = np.nan_to_num(mono, nan=0.0, posinf=1.0, neginf=-1.0)

@@ -200,14 +200,25 @@ class StopFlag:
 
 
 # ---------------------------------------------------------------------------- sources
-def run_file(wav: np.ndarray, rx: Any, out: Output, stop: StopFlag, gain: float) -> None:
-    if gain != 1.0:
-        wav = wav * np.float32(gain)
+def run_file(blocks: Any, rx: Any, out: Output, stop: StopFlag, gain: float) -> None:
+    """Decode a recording: ``blocks`` (audio_io.iter_audio, or one array) are
+    fed in CHUNK_S pieces, as from a microphone; memory stays bounded."""
+    if isinstance(blocks, np.ndarray):
+        blocks = [blocks]
     step = int(CHUNK_S * SR)
-    for i in range(0, len(wav), step):
+    carry = np.zeros(0, np.float32)
+    for block in blocks:
+        wav = np.concatenate([carry, block * np.float32(gain) if gain != 1.0 else block])
+        n = len(wav) // step * step           # whole chunks; the rest waits for the next block
+        for i in range(0, n, step):
+            if stop.is_set():
+                break
+            out.emit(rx.feed(wav[i : i + step]))
+        carry = wav[n:]
         if stop.is_set():
             break
-        out.emit(rx.feed(wav[i : i + step]))
+    if carry.size and not stop.is_set():
+        out.emit(rx.feed(carry))
     out.emit(rx.flush())
 
 
@@ -354,8 +365,7 @@ def _main(argv: list[str] | None) -> int:
     key = load_key(a.key)                         # bad key file: exit 2 before the audio
     wav = None
     if a.input is not None:
-        wav = audio_io.load_wav(a.input, SR)     # bad file: exit 2 before loading models
-        log.info("%s: %.2f s of audio", a.input, len(wav) / SR)
+        wav = audio_io.iter_audio(a.input, SR)   # bad header: exit 2 before loading models
     elif a.device:
         audio_io.find_device(a.device, kind="input")   # unknown device: exit 2
     if a.ack_device is not None:
