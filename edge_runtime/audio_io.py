@@ -9,6 +9,7 @@ Devices (PortAudio via sounddevice, imported lazily so that file-only use, e.g.
 ``--input FILE``, works on a machine without PortAudio)
     list_devices(kind) / format_device_list(kind) / find_device(query, kind)
     RingBuffer + open_input_stream(...)   streaming capture for the receiver
+    Microphone(device)            live input that reopens a lost device: chunks and Gap events
     play(wav, device, sample_rate, volume)   blocking playback via an OutputStream
 
 Every user-facing failure is an AudioIOError with a short message (one line, or one
@@ -21,6 +22,7 @@ import logging
 import math
 import os
 import threading
+import time
 from functools import lru_cache
 from typing import Any, Iterator
 
@@ -42,6 +44,9 @@ __all__ = [
     "format_device_list",
     "RingBuffer",
     "open_input_stream",
+    "refresh_devices",
+    "Microphone",
+    "Gap",
     "play",
     "PLAY_LEAD_S",
     "PLAY_TAIL_S",
@@ -724,6 +729,227 @@ def _describe(dev: int | None, kind: str) -> str:
         return f"{dev} ({_sd().query_devices(dev)['name']})"
     except Exception:
         return str(dev)
+
+
+class Gap:
+    """An event of :class:`Microphone`, in stream order between the chunks:
+    audio that did not arrive.
+
+    ``n_samples``: how many samples are missing here; ``overflow``: True when
+    decoding fell behind and the ring dropped the oldest samples, False for
+    the time the device was gone; ``lost``: the device has just gone away
+    (``n_samples`` is 0: the gap's length comes in a second Gap once the
+    device is back). :meth:`apply` does what a Receiver should do with it."""
+
+    __slots__ = ("n_samples", "overflow", "lost")
+
+    def __init__(self, n_samples: int, overflow: bool, lost: bool = False) -> None:
+        self.n_samples, self.overflow, self.lost = int(n_samples), bool(overflow), bool(lost)
+
+    def apply(self, rx: Any) -> list:
+        """``rx.flush()`` for a lost device (finish what is pending now), else
+        ``rx.skip(n_samples, overflow)``; returns the messages."""
+        return rx.flush() if self.lost else rx.skip(self.n_samples, overflow=self.overflow)
+
+    def __eq__(self, other: object) -> bool:
+        return (isinstance(other, Gap) and (self.n_samples, self.overflow, self.lost)
+                == (other.n_samples, other.overflow, other.lost))
+
+    def __repr__(self) -> str:
+        return f"Gap({self.n_samples}, overflow={self.overflow}, lost={self.lost})"
+
+
+def _close_quietly(stream: Any) -> None:
+    """Abort and close a stream in a helper thread: on a vanished USB device
+    PortAudio calls can hang, and the capture must stay responsive."""
+    def work() -> None:
+        for name in ("abort", "close"):
+            try:
+                getattr(stream, name)()
+            except Exception as e:  # noqa: BLE001 - anything PortAudio throws
+                log.debug("stream.%s: %s", name, e)
+    t = threading.Thread(target=work, daemon=True)
+    t.start()
+    t.join(timeout=0.5)
+
+
+class Microphone:
+    """Live input as an iterator that survives the device: yields float32 mono
+    chunks (about ``chunk_s`` each, at ``sample_rate``) and :class:`Gap` events,
+    until :meth:`close` (or ``stop``, a threading.Event, is set)::
+
+        rx = Receiver()
+        with Microphone("usb") as mic:
+            for x in mic:
+                msgs = x.apply(rx) if isinstance(x, Gap) else rx.feed(x)
+
+    The device is opened on the first ``next()``. A device that fails to open,
+    stops, or delivers nothing for STALL_S seconds is closed (a Gap with
+    ``lost``) and reopened with exponential backoff (BACKOFF_MIN_S ..
+    BACKOFF_MAX_S, reset after STABLE_S of good capture); the devices are
+    re-scanned before every reopen (:func:`refresh_devices`: a re-plugged USB
+    microphone gets a new index) unless ``refresh`` is False (another stream
+    is open). When the device is back, a Gap gives the time it was gone.
+    Decoding that falls behind by more than ``ring_s`` loses the oldest audio
+    (a Gap with ``overflow``); overflows the device reports are counted in
+    ``input_overflows`` and logged. At the end the audio still buffered is
+    yielded, then the iteration stops.
+
+    ``device``: index or name query (:func:`find_device`), None = default.
+    ``open_stream(device, ring)`` (tests) replaces the default opener and
+    returns a stream with start()/abort()/close() and ``active``.
+    """
+
+    STALL_S = 5.0               # no samples for this long: the device is gone
+    BACKOFF_MIN_S, BACKOFF_MAX_S = 0.5, 10.0
+    STABLE_S = 10.0             # a stream that delivered this long resets the backoff
+
+    def __init__(self, device: int | str | None = None, sample_rate: int = AUDIO.sample_rate,
+                 chunk_s: float = 0.1, *, open_stream: Any = None, refresh: bool = True,
+                 stop: threading.Event | None = None, ring_s: float = 10.0) -> None:
+        self.device, self.sample_rate, self.chunk_s = device, int(sample_rate), float(chunk_s)
+        self.refresh = refresh
+        self._open_stream = open_stream
+        self._stop = stop if stop is not None else threading.Event()
+        self.ring = RingBuffer(int(ring_s * self.sample_rate))
+        self.opens = 0              # attempts so far
+        self.input_overflows = 0    # reported by the device
+        self.dropped = 0            # samples the ring dropped (decoding fell behind)
+        self._stream: Any = None
+        self._lock = threading.Lock()
+        self._busy = False          # the iteration is running (not paused at a yield)
+        self._it: Iterator[np.ndarray | Gap] | None = None
+
+    def __iter__(self) -> Iterator[np.ndarray | Gap]:
+        if self._it is None:
+            self._it = self._run()
+        return self._it
+
+    def __enter__(self) -> "Microphone":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._stop.is_set()
+
+    def close(self) -> None:
+        """End the iteration (it yields what is buffered, then stops). Safe
+        from another thread or a signal handler; the stream is closed here
+        when no iteration is running, else by the iteration, within a chunk."""
+        self._stop.set()
+        if not self._busy:
+            self._shutdown()
+
+    def _shutdown(self) -> None:
+        with self._lock:
+            stream, self._stream = self._stream, None
+        if stream is not None:
+            _close_quietly(stream)
+
+    def _open(self) -> Any:
+        if self._open_stream is not None:
+            return self._open_stream(self.device, self.ring)
+        if self.opens > 1 and self.refresh:
+            refresh_devices()              # a re-plugged USB mic gets a new index
+        idx = find_device(self.device, kind="input")
+        return open_input_stream(idx, self.sample_rate,
+                                 blocksize=int(self.chunk_s * self.sample_rate), ring=self.ring)
+
+    def _run(self) -> Iterator[np.ndarray | Gap]:
+        self._busy = True
+        try:
+            yield from self._capture()
+            self._shutdown()
+            rest = self.ring.read_available()
+            if rest.size:
+                self._busy = False
+                yield rest
+                self._busy = True
+        finally:
+            self._busy = False
+            self._shutdown()
+
+    def _yield(self, item: np.ndarray | Gap) -> Iterator[np.ndarray | Gap]:
+        self._busy = False
+        yield item
+        self._busy = True
+
+    def _capture(self) -> Iterator[np.ndarray | Gap]:
+        sr, ring, stop = self.sample_rate, self.ring, self._stop
+        step = int(self.chunk_s * sr)
+        backoff = self.BACKOFF_MIN_S
+        lost_at: float | None = None
+        opened_at = last_data = 0.0
+        seen_dropped = seen_ovf = 0
+        while not stop.is_set():
+            if self._stream is None:
+                stream = None
+                try:
+                    ring.clear()
+                    self.opens += 1
+                    stream = self._open()
+                    stream.start()
+                except Exception as e:  # AudioIOError, PortAudioError, ...
+                    if stream is not None:
+                        _close_quietly(stream)
+                    log.warning("cannot open the input device (%s); retrying in %.1f s",
+                                _one_line(e), backoff)
+                    stop.wait(backoff)
+                    backoff = min(backoff * 2.0, self.BACKOFF_MAX_S)
+                    continue
+                with self._lock:
+                    self._stream = stream
+                if stop.is_set():          # closed while opening
+                    break
+                now = time.monotonic()
+                opened_at = last_data = now
+                if lost_at is not None:
+                    log.warning("input device back after %.1f s", now - lost_at)
+                    yield from self._yield(Gap(int((now - lost_at) * sr), overflow=False))
+                    lost_at = None
+                    if stop.is_set():
+                        break
+                else:
+                    log.info("listening (device %s)", self.device or "default")
+            ring.wait(step, timeout=self.chunk_s * 2)
+            chunk = ring.read_available()
+            now = time.monotonic()
+            dropped, in_ovf = ring.dropped, ring.input_overflows
+            if in_ovf != seen_ovf:
+                n = in_ovf - seen_ovf
+                self.input_overflows += n
+                log.warning("input overflow reported by the device (%d, %d in total)", n, in_ovf)
+                seen_ovf = in_ovf
+            if dropped != seen_dropped:
+                n = dropped - seen_dropped
+                seen_dropped = dropped
+                self.dropped += n
+                log.warning("decoding fell behind: %.2f s of input dropped", n / sr)
+                yield from self._yield(Gap(n, overflow=True))
+                if stop.is_set():
+                    break
+            if chunk.size:
+                last_data = now
+                yield from self._yield(chunk)
+                if stop.is_set():
+                    break
+                if now - opened_at > self.STABLE_S:
+                    backoff = self.BACKOFF_MIN_S
+            try:
+                active = bool(self._stream.active)
+            except Exception:  # noqa: BLE001
+                active = False
+            if not active or now - last_data > self.STALL_S:
+                why = "stream stopped" if not active else f"no audio for {now - last_data:.1f} s"
+                log.warning("input device lost (%s); reopening", why)
+                self._shutdown()
+                lost_at = last_data
+                yield from self._yield(Gap(0, overflow=False, lost=True))
+                stop.wait(backoff)
+                backoff = min(backoff * 2.0, self.BACKOFF_MAX_S)
 
 
 def play(wav: np.ndarray, device: int | str | None = None,

@@ -44,14 +44,13 @@ import os
 import signal
 import sys
 import threading
-import time
 from typing import Any
 
 import numpy as np
 
 from . import audio_io, hooks
 from .cli_common import (ArgumentParser, add_common_args, add_link_args, id_list, load_bundle,
-                         load_key, one_line, positive_float, run_main, setup_logging)
+                         load_key, positive_float, run_main, setup_logging)
 from .config import AUDIO
 
 PROG = "artoo-rx"
@@ -60,9 +59,6 @@ log = logging.getLogger(PROG)
 SR = AUDIO.sample_rate
 CHUNK_S = 0.1
 RING_S = 10.0
-STALL_S = 5.0              # no samples for this long: the device is gone
-BACKOFF_MIN_S, BACKOFF_MAX_S = 0.5, 10.0
-STABLE_S = 10.0            # a stream that delivered this long resets the backoff
 
 
 def parse_gain(s: str) -> float:
@@ -222,104 +218,24 @@ def run_file(blocks: Any, rx: Any, out: Output, stop: StopFlag, gain: float) -> 
     out.emit(rx.flush())
 
 
-def _close_quietly(stream: Any) -> None:
-    """Abort and close a stream in a helper thread: on a vanished USB device
-    PortAudio calls can hang, and the loop must stay responsive."""
-    def work() -> None:
-        for name in ("abort", "close"):
-            try:
-                getattr(stream, name)()
-            except Exception as e:  # noqa: BLE001 - anything PortAudio throws
-                log.debug("stream.%s: %s", name, e)
-    t = threading.Thread(target=work, daemon=True)
-    t.start()
-    t.join(timeout=0.5)
-
-
 def run_live(device: str | None, rx: Any, out: Output, stop: StopFlag, gain: float,
              open_stream: Any = None, refresh: bool = True) -> None:
-    """Capture until stopped. ``open_stream(device, ring)`` (tests) returns a
-    started-able stream; default audio_io.open_input_stream. ``refresh``: re-scan
-    PortAudio's devices before reopening a lost one (False while another stream,
-    the ACK speaker, may be open)."""
-    if open_stream is None:
-        def open_stream(dev, ring):
-            if opens > 1 and refresh:
-                audio_io.refresh_devices()     # a re-plugged USB mic gets a new index
-            idx = audio_io.find_device(dev, kind="input") if dev else None
-            return audio_io.open_input_stream(idx, SR, blocksize=int(CHUNK_S * SR), ring=ring)
-    ring = audio_io.RingBuffer(int(RING_S * SR))
-    step = int(CHUNK_S * SR)
-    stream = None
-    backoff = BACKOFF_MIN_S
-    lost_at: float | None = None
-    opens = 0                  # attempts so far: every retry re-scans the devices
-    opened_at = last_data = 0.0
-    seen = {"dropped": 0, "input_overflows": 0}
-    while not stop.is_set():
-        if stream is None:
-            try:
-                ring.clear()
-                opens += 1
-                stream = open_stream(device, ring)
-                stream.start()
-            except Exception as e:  # AudioIOError, PortAudioError, ...
-                if stream is not None:
-                    _close_quietly(stream)
-                    stream = None
-                log.warning("cannot open the input device (%s); retrying in %.1f s",
-                            one_line(e), backoff)
-                stop.wait(backoff)
-                backoff = min(backoff * 2.0, BACKOFF_MAX_S)
-                continue
-            now = time.monotonic()
-            opened_at = last_data = now
-            if lost_at is not None:
-                log.warning("input device back after %.1f s", now - lost_at)
-                out.emit(rx.skip(int((now - lost_at) * SR), overflow=False))
-                lost_at = None
+    """Capture until stopped (audio_io.Microphone: reopen, backoff, stall
+    detection, overflow accounting). ``open_stream(device, ring)`` (tests)
+    returns a start-able stream; default audio_io.open_input_stream.
+    ``refresh``: re-scan PortAudio's devices before reopening a lost one
+    (False while another stream, the ACK speaker, may be open)."""
+    mic = audio_io.Microphone(device, SR, CHUNK_S, open_stream=open_stream, refresh=refresh,
+                              stop=stop.event, ring_s=RING_S)
+    try:
+        for x in mic:
+            if isinstance(x, audio_io.Gap):
+                out.emit(x.apply(rx))
             else:
-                log.info("listening (device %s)", device or "default")
-        ring.wait(step, timeout=CHUNK_S * 2)
-        chunk = ring.read_available()
-        now = time.monotonic()
-        dropped, in_ovf = ring.dropped, ring.input_overflows
-        if in_ovf != seen["input_overflows"]:
-            n = in_ovf - seen["input_overflows"]
-            rx.stats["overflows"] += n
-            log.warning("input overflow reported by the device (%d, %d in total)", n, in_ovf)
-            seen["input_overflows"] = in_ovf
-        if dropped != seen["dropped"]:
-            n = dropped - seen["dropped"]
-            seen["dropped"] = dropped
-            log.warning("decoding fell behind: %.2f s of input dropped", n / SR)
-            out.emit(rx.skip(n))
-        if chunk.size:
-            last_data = now
-            if gain != 1.0:
-                chunk = chunk * np.float32(gain)
-            out.emit(rx.feed(chunk))
-            if now - opened_at > STABLE_S:
-                backoff = BACKOFF_MIN_S
-        active = True
-        try:
-            active = bool(stream.active)
-        except Exception:  # noqa: BLE001
-            active = False
-        if not active or now - last_data > STALL_S:
-            why = "stream stopped" if not active else f"no audio for {now - last_data:.1f} s"
-            log.warning("input device lost (%s); reopening", why)
-            _close_quietly(stream)
-            stream = None
-            lost_at = last_data
-            out.emit(rx.flush())
-            stop.wait(backoff)
-            backoff = min(backoff * 2.0, BACKOFF_MAX_S)
-    if stream is not None:
-        _close_quietly(stream)
-    rest = ring.read_available()
-    if rest.size:
-        out.emit(rx.feed(rest * np.float32(gain)))
+                out.emit(rx.feed(x * np.float32(gain) if gain != 1.0 else x))
+    finally:
+        mic.close()
+        rx.stats["overflows"] += mic.input_overflows
     out.emit(rx.flush())
 
 

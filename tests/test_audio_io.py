@@ -389,6 +389,197 @@ def test_ringbuffer_threaded_producer_consumer():
 
 
 # ---------------------------------------------------------------------------------------
+# Microphone: reopen, backoff, stall, overflow accounting (fake streams, no PortAudio)
+# ---------------------------------------------------------------------------------------
+class FakeInput:
+    """Writes `audio` into the ring in 1600-sample blocks at ~10x real time,
+    then stops (active -> False, as after a PortAudio error), keeps sending
+    silence (`after="silence"`), or goes quiet while staying active
+    (`after="stall"`). `overflow_at`: report a device input overflow there."""
+
+    def __init__(self, ring, audio, after="die", overflow_at=None):
+        self.ring, self.audio, self.after, self.overflow_at = ring, audio, after, overflow_at
+        self.active = False
+        self.closed = False
+        self._halt = threading.Event()
+
+    def start(self):
+        self.active = True
+        threading.Thread(target=self._run, daemon=True).start()
+
+    def _run(self):
+        pos = 0
+        while not self._halt.is_set():
+            if pos < len(self.audio):
+                if self.overflow_at is not None and pos <= self.overflow_at < pos + 1600:
+                    self.ring.note_input_overflow()
+                self.ring.write(self.audio[pos: pos + 1600])
+                pos += 1600
+            elif self.after == "die":
+                self.active = False
+                return
+            elif self.after == "silence":
+                self.ring.write(np.zeros(1600, np.float32))
+            time.sleep(0.01)
+
+    def abort(self):
+        self._halt.set()
+        self.active = False
+
+    def close(self):
+        self.abort()
+        self.closed = True
+
+
+def _collect(mic, until, timeout=10.0):
+    """Events of `mic` (chunks concatenated between Gaps) until `until(events)`."""
+    events, audio = [], []
+    deadline = time.monotonic() + timeout
+    for x in mic:
+        if isinstance(x, audio_io.Gap):
+            if audio:
+                events.append(np.concatenate(audio))
+                audio = []
+            events.append(x)
+        else:
+            audio.append(x)
+        if until(events, audio) or time.monotonic() > deadline:
+            mic.close()
+    if audio:
+        events.append(np.concatenate(audio))
+    return events
+
+
+def test_microphone_reopens_with_growing_backoff_and_reports_the_gap(monkeypatch):
+    monkeypatch.setattr(audio_io.Microphone, "BACKOFF_MIN_S", 0.1)
+    a1 = np.arange(8000, dtype=np.float32) / 8000
+    a2 = -np.arange(4800, dtype=np.float32) / 4800
+    opens = []
+
+    def open_stream(device, ring):
+        assert device == "usb"
+        opens.append(time.monotonic())
+        if len(opens) == 1:
+            return FakeInput(ring, a1)
+        if len(opens) in (2, 3):
+            raise AudioIOError("no input device name contains 'usb'")
+        return FakeInput(ring, a2, after="silence")
+
+    mic = audio_io.Microphone("usb", 16000, 0.1, open_stream=open_stream)
+    ev = _collect(mic, lambda e, a: len(e) >= 3 and sum(map(len, a)) >= len(a2))
+    assert len(opens) == 4
+    gaps = np.diff(opens)                      # backoff grows: 0.1, 0.2, 0.4 s
+    assert gaps[0] >= 0.09 and gaps[1] >= 0.18 and gaps[2] >= 0.38 and gaps[2] > gaps[1]
+    assert isinstance(ev[0], np.ndarray) and isinstance(ev[3], np.ndarray)
+    np.testing.assert_array_equal(ev[0], a1)             # everything before the loss, in order
+    assert ev[1] == audio_io.Gap(0, overflow=False, lost=True)
+    np.testing.assert_array_equal(ev[3][: len(a2)], a2)   # the new stream from its start
+    # the time the device was gone: from its last sample to the reopen
+    gone = [x for x in ev if isinstance(x, audio_io.Gap) and not x.lost]
+    assert len(gone) == 1 and not gone[0].overflow
+    assert 0.6 * 16000 <= gone[0].n_samples <= 3.0 * 16000, gone[0]
+    assert mic.dropped == 0 and mic.input_overflows == 0
+
+
+def test_microphone_stall_is_a_lost_device(monkeypatch):
+    monkeypatch.setattr(audio_io.Microphone, "BACKOFF_MIN_S", 0.05)
+    monkeypatch.setattr(audio_io.Microphone, "STALL_S", 0.4)
+    streams = []
+
+    def open_stream(device, ring):
+        streams.append(FakeInput(ring, np.ones(3200, np.float32),
+                                 after="stall" if not streams else "silence"))
+        return streams[-1]
+
+    mic = audio_io.Microphone(None, 16000, 0.1, open_stream=open_stream)
+    t0 = time.monotonic()
+    ev = _collect(mic, lambda e, a: len(streams) == 2 and sum(map(len, a)) >= 3200)
+    gaps = [x for x in ev if isinstance(x, audio_io.Gap)]
+    assert gaps[0].lost and not gaps[1].lost and gaps[1].n_samples >= 0.4 * 16000
+    assert streams[0].closed and streams[0].active is False    # the stalled stream was closed
+    assert time.monotonic() - t0 < 5
+
+
+def test_microphone_counts_overflows_and_reports_dropped_audio():
+    ring_holder = {}
+
+    def open_stream(device, ring):
+        ring_holder["ring"] = ring
+        return FakeInput(ring, np.ones(16000, np.float32), after="silence", overflow_at=4800)
+
+    mic = audio_io.Microphone(None, 16000, 0.1, open_stream=open_stream, ring_s=0.5)
+    it = iter(mic)
+    first = next(it)
+    assert isinstance(first, np.ndarray)
+    time.sleep(1.0)                            # decoding falls behind by 1 s > the 0.5 s ring
+    ev = []
+    for x in it:
+        ev.append(x)
+        if isinstance(x, audio_io.Gap):
+            break
+    gap = ev[-1]
+    assert gap.overflow and not gap.lost
+    assert gap.n_samples == mic.dropped == ring_holder["ring"].dropped > 0
+    assert mic.input_overflows == 1
+    mic.close()
+    assert all(isinstance(x, np.ndarray) for x in it)
+
+
+def test_microphone_default_opener_rescans_before_a_reopen(monkeypatch):
+    """The first open uses PortAudio's list as it is; every retry re-scans
+    (refresh_devices) before resolving the device name again."""
+    calls = []
+    monkeypatch.setattr(audio_io.Microphone, "BACKOFF_MIN_S", 0.01)
+    monkeypatch.setattr(audio_io, "refresh_devices", lambda: calls.append("refresh"))
+
+    def find_device(query, kind=None):
+        calls.append(("find", query, kind))
+        if calls.count(("find", query, kind)) < 3:
+            raise AudioIOError("no input device name contains 'usb'")
+        return 7
+
+    def open_input_stream(idx, sr, blocksize=0, ring=None):
+        calls.append(("open", idx, sr, blocksize))
+        return FakeInput(ring, np.ones(1600, np.float32), after="silence")
+
+    monkeypatch.setattr(audio_io, "find_device", find_device)
+    monkeypatch.setattr(audio_io, "open_input_stream", open_input_stream)
+    with audio_io.Microphone("usb", 16000, 0.1) as mic:
+        assert isinstance(next(iter(mic)), np.ndarray)
+    assert calls == [("find", "usb", "input"), "refresh", ("find", "usb", "input"), "refresh",
+                     ("find", "usb", "input"), ("open", 7, 16000, 1600)]
+    calls.clear()
+    with audio_io.Microphone("usb", 16000, 0.1, refresh=False) as mic:   # another stream open
+        next(iter(mic))
+    assert "refresh" not in calls
+
+
+def test_microphone_close_ends_the_iteration_promptly_and_yields_the_rest():
+    stream = {}
+
+    def failing(device, ring):
+        raise AudioIOError("no input device")
+
+    mic = audio_io.Microphone(None, 16000, 0.1, open_stream=failing)
+    threading.Timer(0.3, mic.close).start()    # during the backoff wait
+    t0 = time.monotonic()
+    assert list(mic) == []
+    assert time.monotonic() - t0 < 1.0
+
+    def open_stream(device, ring):
+        stream["s"] = FakeInput(ring, np.zeros(0, np.float32), after="stall")
+        return stream["s"]
+
+    mic = audio_io.Microphone(None, 16000, 0.1, open_stream=open_stream)
+    it = iter(mic)
+    threading.Timer(0.3, lambda: (mic.ring.write(np.full(100, 0.5, np.float32)),
+                                  mic.close())).start()
+    rest = list(it)
+    assert stream["s"].closed
+    assert sum(len(x) for x in rest) == 100 and all(isinstance(x, np.ndarray) for x in rest)
+
+
+# ---------------------------------------------------------------------------------------
 # Live: headless PulseAudio loopback (tests/audio_loopback/setup.sh)
 # ---------------------------------------------------------------------------------------
 PLAYER = """

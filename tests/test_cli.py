@@ -303,7 +303,7 @@ def test_live_device_loss_and_reconnect(ps, monkeypatch):
     tx = Transmitter(bundle=ps)
     m1 = np.concatenate([silence(0.3), tx.synthesize("first"), silence(2.5)])
     m2 = np.concatenate([silence(0.3), tx.synthesize("<ACK> second"), silence(2.5)])
-    monkeypatch.setattr(cli_rx, "BACKOFF_MIN_S", 0.1)
+    monkeypatch.setattr(audio_io.Microphone, "BACKOFF_MIN_S", 0.1)
     opens = []
 
     def open_stream(device, ring):
