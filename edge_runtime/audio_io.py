@@ -21,6 +21,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import stat
 import threading
 import time
 from functools import lru_cache
@@ -282,15 +283,49 @@ def _check_path(p: str) -> None:
         raise AudioIOError(f"{p}: file is empty (0 bytes), not an audio file")
 
 
-def _open_checked(p: str) -> Any:
-    """sf.SoundFile(p) whose header is plausible (raises AudioIOError, having
-    allocated nothing for the audio)."""
-    _check_path(p)
+RAW_FORMAT = "s16le"    # headerless input (raw_rate=...): signed 16-bit little-endian PCM
+
+
+def _stream_size(src: Any) -> int | None:
+    """Bytes in an open regular file (``< rec.wav``), None for a pipe."""
     try:
-        f = sf.SoundFile(p)
+        fd = src if isinstance(src, int) else src.fileno()
+        st = os.fstat(fd)
+    except (AttributeError, OSError, ValueError):
+        return None
+    return st.st_size if stat.S_ISREG(st.st_mode) else None
+
+
+def _open_checked(p: str, src: Any = None, raw_rate: int | None = None,
+                  raw_channels: int = 1) -> Any:
+    """sf.SoundFile(p) whose header is plausible (raises AudioIOError, having
+    allocated nothing for the audio). ``src``: an open binary file or a file
+    descriptor to read instead (from where it stands; never closed), ``p``
+    naming it in messages. ``raw_rate``: headerless RAW_FORMAT PCM of that
+    rate and ``raw_channels`` channels."""
+    kw: dict[str, Any] = {}
+    if raw_rate is not None:
+        if not MIN_RATE <= int(raw_rate) <= MAX_RATE or not 0 < int(raw_channels) <= MAX_CHANNELS:
+            raise AudioIOError(f"{p}: unsupported raw PCM: {raw_rate} Hz, {raw_channels} "
+                               f"channel(s) (expected {MIN_RATE}..{MAX_RATE} Hz, "
+                               f"1..{MAX_CHANNELS} channels)")
+        kw = dict(format="RAW", subtype="PCM_16", endian="LITTLE", samplerate=int(raw_rate),
+                  channels=int(raw_channels))
+    if src is None:
+        _check_path(p)
+        size = None
+    else:
+        size = _stream_size(src)
+        if size == 0:
+            raise AudioIOError(f"{p}: is empty (0 bytes), not audio")
+        kw["closefd"] = False
+    try:
+        f = sf.SoundFile(p if src is None else src, **kw)
     except _SF_ERRORS as e:
         raise AudioIOError(f"{p}: cannot read as audio ({_sf_reason(e)})") from e
     sr_in, ch, frames = int(f.samplerate), int(f.channels), int(f.frames)
+    if src is None:
+        size = os.path.getsize(p)
     why = None
     if not 0 < ch <= MAX_CHANNELS or sr_in <= 0:
         why = f"invalid audio header ({ch} channels, {sr_in} Hz)"
@@ -298,26 +333,50 @@ def _open_checked(p: str) -> Any:
     # a 34M-tap filter (MemoryError). Real recordings are 1 kHz..768 kHz.
     elif not MIN_RATE <= sr_in <= MAX_RATE:
         why = f"unsupported sample rate {sr_in} Hz (expected {MIN_RATE}..{MAX_RATE})"
-    elif f.seekable() and frames > MAX_FRAMES_PER_BYTE * max(1, os.path.getsize(p)):
+    elif size is not None and f.seekable() and frames > MAX_FRAMES_PER_BYTE * max(1, size):
         why = (f"the header claims {frames} frames ({frames / sr_in / 3600:.0f} h), "
-               f"impossible for a {os.path.getsize(p)}-byte file")
+               f"impossible for a {size}-byte file")
     if why is not None:
         f.close()
         raise AudioIOError(f"{p}: {why}")
     return f
 
 
-def iter_audio(path: str | os.PathLike, sample_rate: int = AUDIO.sample_rate,
-               block_frames: int = 1 << 16) -> Iterator[np.ndarray]:
+def iter_audio(path: str | os.PathLike | Any, sample_rate: int = AUDIO.sample_rate,
+               block_frames: int = 1 << 16, *, name: str | None = None,
+               raw_rate: int | None = None, raw_channels: int = 1) -> Iterator[np.ndarray]:
     """The file as float32 mono blocks at ``sample_rate``, read and resampled a
     block at a time: memory stays bounded whatever the file's length.
     Same checks and errors as :func:`load_wav`, raised by this call (before
     the first block) where the header is at fault, by the iteration where the
-    data is."""
-    p = os.fspath(path)
-    f = _open_checked(p)
-    log.info("%s: %.2f s of audio (header), %d Hz, %d channel(s)", p,
-             f.frames / f.samplerate, f.samplerate, f.channels)
+    data is.
+
+    ``path`` may also be an open binary file or a file descriptor, e.g.
+    standard input (a pipe: read as it arrives, up to ``block_frames`` frames
+    at a time; never closed), ``name`` naming it in messages. Through a pipe
+    libsndfile reads WAV, AU and the like, not FLAC or Ogg (they seek).
+    ``raw_rate``: the input has no header: RAW_FORMAT (s16le) PCM, that rate,
+    ``raw_channels`` interleaved channels."""
+    src = None
+    if isinstance(path, (str, os.PathLike)):
+        p = os.fspath(path)
+    else:
+        src = path
+        try:
+            src = path.fileno()        # libsndfile reads a pipe by its descriptor
+        except (AttributeError, OSError, ValueError):
+            pass                       # a file object only (io.BytesIO)
+        p = name or getattr(path, "name", None) or "input"
+        if not isinstance(p, str):
+            p = "input"
+    f = _open_checked(p, src, raw_rate, raw_channels)
+    if f.seekable() and raw_rate is None:
+        log.info("%s: %.2f s of audio (header), %d Hz, %d channel(s)", p,
+                 f.frames / f.samplerate, f.samplerate, f.channels)
+    else:
+        log.info("%s: %s, %d Hz, %d channel(s), read as it arrives", p,
+                 "raw PCM " + RAW_FORMAT if raw_rate is not None else f"{f.format} {f.subtype}",
+                 f.samplerate, f.channels)
     return _blocks(p, f, sample_rate, block_frames)
 
 

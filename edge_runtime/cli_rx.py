@@ -7,6 +7,11 @@
     artoo-rx --id 2 --accept-from 1,5     only messages to robot 2 (or broadcast) from 1 or 5
     artoo-rx --key /etc/artoo/key         refuse unsigned, forged and replayed messages
     artoo-rx --input rec.wav              decode a recording (any rate/channels)
+    arecord -f S16_LE -r 16000 -t wav | artoo-rx --input -
+                                          decode standard input as it arrives (a WAV
+                                          header; FLAC and Ogg need a file)
+    arecord -f S16_LE -r 48000 -t raw | artoo-rx --input - --raw-rate 48000
+                                          headerless s16le PCM (--raw-channels N)
     artoo-rx --id 2 --device monitor --ack-device sink
                                           acknowledge every message addressed to robot 2
                                           (artoo-tx --reliable waits for it)
@@ -41,6 +46,7 @@ import argparse
 import json
 import logging
 import os
+import queue
 import signal
 import sys
 import threading
@@ -49,8 +55,8 @@ from typing import Any
 import numpy as np
 
 from . import audio_io, hooks
-from .cli_common import (ArgumentParser, add_common_args, add_link_args, id_list, load_bundle,
-                         load_key, positive_float, run_main, setup_logging)
+from .cli_common import (ArgumentParser, CliError, add_common_args, add_link_args, id_list,
+                         load_bundle, load_key, positive_float, run_main, setup_logging)
 from .config import AUDIO
 
 PROG = "artoo-rx"
@@ -59,6 +65,7 @@ log = logging.getLogger(PROG)
 SR = AUDIO.sample_rate
 CHUNK_S = 0.1
 RING_S = 10.0
+STDIN_BLOCK = 2048         # frames per read of --input -: a pipe's audio is decoded as it comes
 
 
 def parse_gain(s: str) -> float:
@@ -82,7 +89,14 @@ def build_parser() -> ArgumentParser:
     src = p.add_mutually_exclusive_group()
     src.add_argument("--device", metavar="NAME",
                      help="input device: case-insensitive substring of its name, or its index")
-    src.add_argument("--input", metavar="FILE.wav", help="decode an audio file instead of listening")
+    src.add_argument("--input", metavar="FILE.wav",
+                     help="decode an audio file instead of listening; '-': standard input "
+                          "(WAV or raw PCM with --raw-rate), read as it arrives")
+    p.add_argument("--raw-rate", type=int, metavar="HZ", default=None,
+                   help="the --input has no header: signed 16-bit little-endian PCM "
+                        "(arecord -f S16_LE -t raw) at HZ")
+    p.add_argument("--raw-channels", type=int, metavar="N", default=1,
+                   help="with --raw-rate: interleaved channels (default 1; averaged)")
     p.add_argument("--json", action="store_true", help="one JSON object per line")
     p.add_argument("--show-invalid", action="store_true",
                    help="also print detections that failed their CRC (valid: false)")
@@ -218,6 +232,35 @@ def run_file(blocks: Any, rx: Any, out: Output, stop: StopFlag, gain: float) -> 
     out.emit(rx.flush())
 
 
+def prefetch(blocks: Any, stop: StopFlag, depth: int = 8) -> Any:
+    """``blocks`` read in a helper thread (at most ``depth`` ahead), so that a
+    stop signal is seen while a pipe's writer is silent: a read blocked in
+    libsndfile would hold the signal handler until data or end of input."""
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    end = object()
+
+    def work() -> None:
+        try:
+            for b in blocks:
+                q.put(b)
+        except BaseException as e:  # noqa: BLE001 - re-raised in the reader
+            q.put(e)
+        else:
+            q.put(end)
+
+    threading.Thread(target=work, name="artoo-rx-stdin", daemon=True).start()
+    while not stop.is_set():
+        try:
+            item = q.get(timeout=0.1)
+        except queue.Empty:
+            continue
+        if item is end:
+            return
+        if isinstance(item, BaseException):
+            raise item
+        yield item
+
+
 def run_live(device: str | None, rx: Any, out: Output, stop: StopFlag, gain: float,
              open_stream: Any = None, refresh: bool = True) -> None:
     """Capture until stopped (audio_io.Microphone: reopen, backoff, stall
@@ -279,9 +322,24 @@ def _main(argv: list[str] | None) -> int:
     if a.exec_queue < 1:
         p.error("--exec-queue must be >= 1")
     key = load_key(a.key)                         # bad key file: exit 2 before the audio
+    if a.input is None and (a.raw_rate is not None or a.raw_channels != 1):
+        p.error("--raw-rate and --raw-channels describe an --input")
+    if a.raw_rate is None and a.raw_channels != 1:
+        p.error("--raw-channels needs --raw-rate")
     wav = None
-    if a.input is not None:
-        wav = audio_io.iter_audio(a.input, SR)   # bad header: exit 2 before loading models
+    if a.input == "-":                         # bad header: exit 2 before loading models
+        if sys.stdin.isatty():
+            p.error("--input -: standard input is a terminal; pipe audio into it")
+        try:
+            wav = audio_io.iter_audio(sys.stdin.buffer, SR, STDIN_BLOCK, name="standard input",
+                                      raw_rate=a.raw_rate, raw_channels=a.raw_channels)
+        except audio_io.AudioIOError as e:
+            hint = ("; standard input takes WAV (FLAC and Ogg need a file), or headerless "
+                    "PCM with --raw-rate HZ"
+                    if a.raw_rate is None and "cannot read as audio" in str(e) else "")
+            raise CliError(f"{e}{hint}") from e
+    elif a.input is not None:
+        wav = audio_io.iter_audio(a.input, SR, raw_rate=a.raw_rate, raw_channels=a.raw_channels)
     elif a.device:
         audio_io.find_device(a.device, kind="input")   # unknown device: exit 2
     if a.ack_device is not None:
@@ -315,7 +373,8 @@ def _main(argv: list[str] | None) -> int:
                                 speaker)
         try:
             if wav is not None:
-                run_file(wav, rx, out, stop, a.input_gain)
+                run_file(prefetch(wav, stop) if a.input == "-" else wav, rx, out, stop,
+                         a.input_gain)
             else:
                 run_live(a.device, rx, out, stop, a.input_gain, refresh=speaker is None)
         finally:
