@@ -6,6 +6,7 @@
     artoo-tx --out m.wav "<STOP> go"      write 16 kHz PCM16 instead of playing
     artoo-tx --id 1 --to 2 "<GOTO> bay 3" from robot 1 to robot 2 (default: broadcast)
     artoo-tx --fec 3 "<STOP>"             strongest error correction (slower on the air)
+    artoo-tx --list-commands              the <CMD> tokens, one per line (--json: an array)
     artoo-tx --id 1 --to 2 --reliable --device sink --listen monitor "<GOTO> bay 3"
                                           wait for robot 2's acknowledgement, retry up to
                                           --retries times; exit 3 if none came
@@ -90,7 +91,10 @@ def build_parser() -> ArgumentParser:
                    metavar="S", help="with '-': stop reading standard input after S seconds "
                                      "without a new line (default: until end of input)")
     p.add_argument("--json", action="store_true",
-                   help="with --listen: one JSON status line per message on stdout")
+                   help="with --listen: one JSON status line per message on stdout; "
+                        "with --list-commands: one JSON array")
+    p.add_argument("--list-commands", action="store_true",
+                   help="print the command tokens (<STOP>, <GO>, ...), one per line, and exit")
     add_link_args(p)
     p.add_argument("--gl-iters", type=int, default=AUDIO.gl_iters, metavar="N",
                    help=f"Griffin-Lim iterations (default {AUDIO.gl_iters})")
@@ -176,6 +180,17 @@ def _main(argv: list[str] | None) -> int:
     setup_logging(PROG, a.verbose)
     if a.list_devices:
         print(audio_io.format_device_list("output"))
+        return 0
+    if a.list_commands:
+        from .vocab import COMMANDS
+
+        tokens = [f"<{c}>" for c in COMMANDS]
+        if a.json:
+            import json
+
+            print(json.dumps(tokens))
+        else:
+            print("\n".join(tokens))
         return 0
     if not a.text:
         p.error("no message given (pass TEXT, or '-' to read standard input)")
