@@ -23,6 +23,7 @@ import torch
 from edge_runtime.config import AUDIO
 
 from .corpus import build_corpus
+from .data import framed  # the same framing the networks were trained on
 from .models import TTS, TTSConfig
 
 log = logging.getLogger("artoo.durations")
@@ -43,8 +44,6 @@ def _batches(msgs: list[list[int]], batch: int, rng: np.random.Generator, framed
 
 def calibrate(tts: TTS, msgs: list[list[int]], steps: int = 2000, batch: int = 32, seed: int = 0) -> dict:
     """Fit tts.duration in place; returns the rounded-duration histogram after."""
-    from .train import framed  # the same framing the networks were trained on
-
     rng = np.random.default_rng(seed)
     target = float(np.log1p(AUDIO.frames_per_token))
     tts.eval()

@@ -14,6 +14,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from .systems import ALL_SYSTEMS  # noqa: E402
+
 SNR_COLS = ["mixed_-10", "mixed_-5", "mixed_0", "mixed_5", "mixed_10", "clean"]
 SNR_X = [-10, -5, 0, 5, 10, 15]          # clean drawn at 15
 STYLE = {
@@ -33,8 +35,6 @@ def _save(fig, path: Path) -> bool:
     return True
 
 def _label(key: str) -> str:
-    from .evaluate import ALL_SYSTEMS
-
     return ALL_SYSTEMS.get(key, (key,))[0]
 
 

@@ -65,6 +65,7 @@ from edge_runtime.preamble import message_offset  # noqa: E402
 from . import channel as ch  # noqa: E402
 from . import measure  # noqa: E402
 from .metrics import edit_distance  # noqa: E402
+from .systems import ALL_SYSTEMS, EXTRA_SYSTEMS, SYSTEMS  # noqa: E402,F401 (EXTRA_SYSTEMS: re-exported)
 
 SR = AUDIO.sample_rate
 HOP = AUDIO.hop
@@ -78,25 +79,8 @@ LENGTHS = [5, 10, 20, 40, 60, 100, 200, 500, 1000]
 EXPERIMENTS = (1, 2, 3, 4, 5, 6, 7, 8)
 
 # ----------------------------------------------------------------------------- systems
-# key -> (label, role, count group). role: ours (co-trained, may be bolded),
-# ablation (ours, never bolded), peer.
-SYSTEMS: dict[str, tuple[str, str, str]] = {
-    "artoo_tts_mel": ("Artoo co-trained (TTS_MEL)", "ours", "artoo"),
-    "artoo_tts_wav": ("Artoo co-trained (TTS_WAV)", "ours", "artoo"),
-    "artoo_ps_wav": ("Artoo co-trained (PS_WAV)", "ours", "artoo"),
-    "artoo_untrained": ("Artoo untrained (TTS_WAV)", "ablation", "untrained"),
-    "ps_detached": ("PS + detached ASR", "ablation", "artoo"),
-    "ggwave_normal": ("GGWave (normal)", "peer", "ggwave"),
-    "ggwave_fast": ("GGWave (fast)", "peer", "ggwave"),
-    "ggwave_fastest": ("GGWave (fastest)", "peer", "ggwave"),
-    "whisper_tiny": ("Whisper-tiny + espeak-ng", "peer", "whisper"),
-}
-EXTRA_SYSTEMS: dict[str, tuple[str, str, str]] = {
-    "artoo_tts_wav_rx": ("Artoo co-trained (TTS_WAV, real link)", "ours", "artoo"),
-    "detached_tts_mel": ("TTS_MEL + detached", "ablation", "artoo"),
-    "detached_tts_wav": ("TTS_WAV + detached", "ablation", "artoo"),
-}
-ALL_SYSTEMS = {**SYSTEMS, **EXTRA_SYSTEMS}
+# SYSTEMS, EXTRA_SYSTEMS and ALL_SYSTEMS (key -> label, role, count group) live
+# in exporter/systems.py, which eval_plots.py reads too.
 MAIN_ROWS = list(SYSTEMS)
 GROUPS = {
     "artoo": ["artoo_tts_mel", "artoo_tts_wav", "artoo_ps_wav", "artoo_untrained", "ps_detached"],

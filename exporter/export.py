@@ -113,7 +113,7 @@ ASR_IO = {"inputs": {"mel": ["float32", [1, "T", AUDIO.n_mels]]}, "outputs": {"l
 
 # Payload tokens the link carries: space, letters, digits, punctuation, commands.
 PAYLOAD_IDS = np.array([vocab.SPACE, *range(vocab.FIRST_LETTER, vocab.FIRST_RESERVED), *range(vocab.FIRST_COMMAND, vocab.VOCAB_SIZE)])
-DIGIT_IDS = np.arange(vocab.FIRST_LETTER, vocab.FIRST_LETTER + 64)  # framing digits (see train.framed)
+DIGIT_IDS = np.arange(vocab.FIRST_LETTER, vocab.FIRST_LETTER + 64)  # framing digits (see data.framed)
 
 
 class ExportError(Exception):

@@ -11,7 +11,7 @@ Griffin-Lim (AUDIO.gl_iters, as the transmitter plays it), cached once for
 ``--cache`` training messages, then every step a fresh channel draw, half from
 the co-training channel (channel.sample_channel) and half from
 channel.sample_harsh_channel (room_rir up to RT60 2.5 s, synthetic noise
-textures), cut and normalised as the receiver does (train.receive_window).
+textures), cut and normalised as the receiver does (data.receive_window).
 
 Writes OUT/last.pt every --ckpt-every steps (resumable with --resume) and
 OUT/best.pt (the lowest mean validation CER, checked every --val-every steps on
@@ -39,7 +39,8 @@ from . import channel as ch
 from .corpus import build_corpus, random_payload
 from .metrics import corpus_cer
 from .models import ASR, TTS, ASRConfig, TTSConfig
-from .train import ctc, framed, pad_stack, receive_window
+from .data import framed, pad_stack, receive_window
+from .losses import ctc
 
 log = logging.getLogger("artoo.finetune")
 
