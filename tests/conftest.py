@@ -1,52 +1,34 @@
-"""Make the checkout importable as a whole (benchmarks/ is not an installed
-package), and keep every test's sequence-number state out of $HOME."""
+"""Fixtures shared by the tests (the plain helpers behind them live in
+tests/helpers.py), and every test's sequence-number state kept out of $HOME.
+
+The checkout root and tests/ are on the test path through pyproject.toml
+([tool.pytest.ini_options] pythonpath), so ``benchmarks`` and ``helpers``
+import without sys.path edits."""
 import os
-import shutil
-import subprocess
-import sys
 import tempfile
-from pathlib import Path
 
 import pytest
 
-_REPO = str(Path(__file__).resolve().parents[1])
-if _REPO not in sys.path:
-    sys.path.insert(0, _REPO)
-
-# Set before any test (and any subprocess it starts) creates a Transmitter.
+# Set before any test (and any subprocess it starts) creates a Transmitter,
+# and before anything imports edge_runtime.
 os.environ.setdefault("ARTOO_STATE_DIR", tempfile.mkdtemp(prefix="artoo-test-state-"))
+
+from helpers import PSBundle, loopback_status  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def ps_bundle() -> PSBundle:
+    """The PS stand-in ModelBundle (helpers.PSBundle), one per test module."""
+    return PSBundle()
 
 
 # ---------------------------------------------------------------------------- live audio
-def _loopback_status() -> str | None:
-    """None when the loopback is usable, else the reason to skip."""
-    from edge_runtime import audio_io
-
-    if not shutil.which("pactl"):
-        return "pactl not installed (run tests/audio_loopback/setup.sh as root)"
-    try:
-        r = subprocess.run(["pactl", "info"], capture_output=True, text=True, timeout=5)
-    except (OSError, subprocess.TimeoutExpired) as e:
-        return f"pactl info failed: {e}"
-    if r.returncode != 0 or "Default Sink: loop" not in r.stdout:
-        return "PulseAudio loopback not running (run tests/audio_loopback/setup.sh as root)"
-    try:
-        names = [d["name"] for d in audio_io.list_devices(None)]
-    except audio_io.AudioIOError as e:
-        return str(e)
-    if "loop_sink" not in names or "loop_monitor" not in names:
-        return f"ALSA PCMs loop_sink/loop_monitor not listed by PortAudio: {names}"
-    return None
-
-
-
-
 @pytest.fixture
 def loopback():
     """Call it to skip the test unless the headless PulseAudio loopback
     (tests/audio_loopback/setup.sh) is up."""
     def check() -> None:
-        reason = _loopback_status()
+        reason = loopback_status()
         if reason:
             pytest.skip(reason)
     return check

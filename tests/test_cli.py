@@ -22,7 +22,7 @@ from edge_runtime import audio_io, cli_rx, cli_tx, preamble, vocab
 from edge_runtime.audio_io import AudioIOError, RingBuffer, write_wav
 from edge_runtime.receiver import Receiver
 
-from test_runtime import PSBundle, silence  # tests/ is on sys.path under pytest
+from helpers import PSBundle, silence
 
 REPO = Path(__file__).resolve().parents[1]
 TESTS = Path(__file__).resolve().parent
@@ -345,7 +345,7 @@ def test_sigterm_stops_within_a_second(tmp_path):
     runner.write_text(
         "import sys\n"
         f"sys.path[:0] = [{str(REPO)!r}, {str(TESTS)!r}]\n"
-        "from test_runtime import PSBundle\n"
+        "from helpers import PSBundle\n"
         "import edge_runtime.cli_rx as c\n"
         "c.load_bundle = lambda *a, **k: PSBundle()\n"
         "sys.exit(c.main(sys.argv[1:]))\n")

@@ -15,7 +15,7 @@ from edge_runtime.auth import Key, ReplayGuard, newer
 from edge_runtime.receiver import Receiver
 from edge_runtime.seqstate import SeqStore
 from edge_runtime.transmitter import Transmitter
-from test_runtime import PSBundle, feed_all, silence  # tests/ is on sys.path under pytest
+from helpers import PSBundle, feed_all, silence
 
 REPO = Path(__file__).resolve().parents[1]
 KEY = Key(b"0123456789abcdef-robots")

@@ -123,12 +123,6 @@ def test_artoo_rx_input_prints_the_messages(capsys):
 # ------------------------------------------------------------------------------- live
 def _loopback_status() -> str | None:
     try:
-        from test_audio_io import _loopback_status as status   # tests/ is on sys.path
-    except ImportError:
-        status = None
-    if status is not None:
-        return status()
-    try:
         audio_io.find_device("sink", "output")
         audio_io.find_device("monitor", "input")
     except audio_io.AudioIOError as e:

@@ -1,11 +1,7 @@
-"""Transmitter / Receiver plumbing, without a trained model.
-
-`PSBundle` is a ModelBundle stand-in: its TTS is the procedural synthesizer
-(PS) mel, its "ASR" matches every 6-frame token slot of the window against the
-PS chip templates (cosine similarity of mel magnitudes, level independent)
-and emits one frame per slot plus a blank. That decodes clean PS audio after
-Griffin-Lim, which is all that is needed to test framing, windowing, early
-decoding, drift handling, reassembly, dedupe and bounded state.
+"""Transmitter / Receiver plumbing, without a trained model: the PS stand-in
+bundle (tests/helpers.py PSBundle) decodes clean PS audio after Griffin-Lim,
+which is all that is needed to test framing, windowing, early decoding, drift
+handling, reassembly, dedupe and bounded state.
 """
 from __future__ import annotations
 
@@ -14,54 +10,12 @@ import pytest
 
 from edge_runtime import framing, preamble, synth, vocab
 from edge_runtime.config import AUDIO, FRAME
-from edge_runtime.mel import logmel, normalize_rms
 from edge_runtime.receiver import Message, Receiver, max_window_samples
 from edge_runtime.transmitter import Transmitter
+from helpers import PSBundle, feed_all, silence
 
 SR = AUDIO.sample_rate
 FPT = AUDIO.frames_per_token
-
-
-class PSBundle:
-    """ModelBundle-compatible stand-in (tts_mel / asr_logits)."""
-
-    def __init__(self) -> None:
-        table = synth._chip_table()
-        temps = np.zeros((vocab.VOCAB_SIZE, AUDIO.n_mels))
-        for tid in range(vocab.VOCAB_SIZE):
-            if not table[tid].any():
-                continue
-            m = logmel(normalize_rms(table[tid]))
-            v = np.sqrt(np.expm1(m[2:4]).mean(0))
-            temps[tid] = v / np.linalg.norm(v)
-        self.templates = temps
-        self.asr_calls = 0
-
-    def tts_mel(self, ids) -> np.ndarray:
-        return logmel(normalize_rms(synth.synthesize(list(ids))))
-
-    def asr_logits(self, mel: np.ndarray) -> np.ndarray:
-        self.asr_calls += 1
-        mel = np.asarray(mel, np.float32)
-        n = mel.shape[0] // FPT
-        out = np.full((2 * max(n, 1), vocab.VOCAB_SIZE), -30.0, np.float32)
-        out[:, vocab.BLANK] = 0.0
-        if n == 0:
-            return out
-        p = np.expm1(np.clip(mel[: n * FPT], 0, 30)).reshape(n, FPT, -1)[:, 2:4].mean(1)
-        v = np.sqrt(p)
-        e = v.sum(1)
-        nv = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
-        sims = nv @ self.templates.T
-        loud = e > 0.05 * e.max() if e.max() > 0 else np.zeros(n, bool)
-        for j in range(n):
-            if not loud[j] or sims[j].max() < 0.7:
-                continue
-            z = sims[j] * 40.0
-            z[vocab.BLANK] = 0.8 * 40.0
-            z = z - z.max()
-            out[2 * j] = z - np.log(np.exp(z).sum())
-        return out
 
 
 @pytest.fixture(scope="module")
@@ -72,17 +26,6 @@ def bundle() -> PSBundle:
 @pytest.fixture(scope="module")
 def tx(bundle) -> Transmitter:
     return Transmitter(bundle=bundle)
-
-
-def silence(s: float) -> np.ndarray:
-    return np.zeros(int(round(s * SR)), np.float32)
-
-
-def feed_all(rx: Receiver, wav: np.ndarray, chunk: int = 1600) -> list[Message]:
-    out: list[Message] = []
-    for i in range(0, len(wav), chunk):
-        out += rx.feed(wav[i : i + chunk])
-    return out + rx.flush()
 
 
 def valid(msgs):

@@ -1,5 +1,5 @@
 """benchmarks/streams.py: the stream builder and scorer (always, with the
-test_runtime PS stand-in bundle), and a small CI version of the stream
+PS stand-in bundle, tests/helpers.py), and a small CI version of the stream
 benchmark with the exported models (skipped when models/artoo.json is absent):
 10 messages at 5 dB mixed noise must give no wrong valid message and >= 80 %
 exact matches (loose: `python benchmarks/bench_streams.py` reports the real
@@ -20,12 +20,10 @@ needs_models = pytest.mark.skipif(not (resolve_models_dir() / "artoo.json").is_f
 
 # ----------------------------------------------------------------------------- plumbing
 @pytest.fixture(scope="module")
-def ps_synth():
-    from test_runtime import PSBundle   # tests/ is on sys.path under pytest
-
+def ps_synth(ps_bundle):
     from edge_runtime import Transmitter
 
-    return S.Synth(Transmitter(bundle=PSBundle()))
+    return S.Synth(Transmitter(bundle=ps_bundle))
 
 
 def test_messages_are_seeded_distinct_test_split():

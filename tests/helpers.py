@@ -1,0 +1,101 @@
+"""Helpers shared by the tests (imported as ``helpers``: tests/ is on the
+test path, see [tool.pytest.ini_options] pythonpath in pyproject.toml;
+tests/conftest.py offers them as fixtures too). No test module imports
+another test module.
+
+`PSBundle` is a ModelBundle stand-in: its TTS is the procedural synthesizer
+(PS) mel, its "ASR" matches every 6-frame token slot of the window against the
+PS chip templates (cosine similarity of mel magnitudes, level independent)
+and emits one frame per slot plus a blank. That decodes clean PS audio after
+Griffin-Lim, which is all that is needed to test framing, windowing, early
+decoding, drift handling, reassembly, dedupe and bounded state.
+"""
+from __future__ import annotations
+
+import shutil
+import subprocess
+
+import numpy as np
+
+from edge_runtime import synth, vocab
+from edge_runtime.config import AUDIO
+from edge_runtime.mel import logmel, normalize_rms
+from edge_runtime.receiver import Message, Receiver
+
+SR = AUDIO.sample_rate
+FPT = AUDIO.frames_per_token
+
+
+class PSBundle:
+    """ModelBundle-compatible stand-in (tts_mel / asr_logits)."""
+
+    def __init__(self) -> None:
+        table = synth._chip_table()
+        temps = np.zeros((vocab.VOCAB_SIZE, AUDIO.n_mels))
+        for tid in range(vocab.VOCAB_SIZE):
+            if not table[tid].any():
+                continue
+            m = logmel(normalize_rms(table[tid]))
+            v = np.sqrt(np.expm1(m[2:4]).mean(0))
+            temps[tid] = v / np.linalg.norm(v)
+        self.templates = temps
+        self.asr_calls = 0
+
+    def tts_mel(self, ids) -> np.ndarray:
+        return logmel(normalize_rms(synth.synthesize(list(ids))))
+
+    def asr_logits(self, mel: np.ndarray) -> np.ndarray:
+        self.asr_calls += 1
+        mel = np.asarray(mel, np.float32)
+        n = mel.shape[0] // FPT
+        out = np.full((2 * max(n, 1), vocab.VOCAB_SIZE), -30.0, np.float32)
+        out[:, vocab.BLANK] = 0.0
+        if n == 0:
+            return out
+        p = np.expm1(np.clip(mel[: n * FPT], 0, 30)).reshape(n, FPT, -1)[:, 2:4].mean(1)
+        v = np.sqrt(p)
+        e = v.sum(1)
+        nv = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
+        sims = nv @ self.templates.T
+        loud = e > 0.05 * e.max() if e.max() > 0 else np.zeros(n, bool)
+        for j in range(n):
+            if not loud[j] or sims[j].max() < 0.7:
+                continue
+            z = sims[j] * 40.0
+            z[vocab.BLANK] = 0.8 * 40.0
+            z = z - z.max()
+            out[2 * j] = z - np.log(np.exp(z).sum())
+        return out
+
+
+def silence(s: float) -> np.ndarray:
+    return np.zeros(int(round(s * SR)), np.float32)
+
+
+def feed_all(rx: Receiver, wav: np.ndarray, chunk: int = 1600) -> list[Message]:
+    out: list[Message] = []
+    for i in range(0, len(wav), chunk):
+        out += rx.feed(wav[i : i + chunk])
+    return out + rx.flush()
+
+
+# ---------------------------------------------------------------------------- live audio
+def loopback_status() -> str | None:
+    """None when the loopback is usable, else the reason to skip."""
+    from edge_runtime import audio_io
+
+    if not shutil.which("pactl"):
+        return "pactl not installed (run tests/audio_loopback/setup.sh as root)"
+    try:
+        r = subprocess.run(["pactl", "info"], capture_output=True, text=True, timeout=5)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        return f"pactl info failed: {e}"
+    if r.returncode != 0 or "Default Sink: loop" not in r.stdout:
+        return "PulseAudio loopback not running (run tests/audio_loopback/setup.sh as root)"
+    try:
+        names = [d["name"] for d in audio_io.list_devices(None)]
+    except audio_io.AudioIOError as e:
+        return str(e)
+    if "loop_sink" not in names or "loop_monitor" not in names:
+        return f"ALSA PCMs loop_sink/loop_monitor not listed by PortAudio: {names}"
+    return None
