@@ -41,7 +41,7 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
+if not __package__ and str(REPO) not in sys.path:  # run as a script (python benchmarks/x.py)
     sys.path.insert(0, str(REPO))
 
 import numpy as np  # noqa: E402

@@ -8,7 +8,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+if not __package__:  # run as a script (python benchmarks/x.py)
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.streams import main  # noqa: E402
 

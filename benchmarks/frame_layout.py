@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
+if not __package__ and str(REPO) not in sys.path:  # run as a script (python benchmarks/x.py)
     sys.path.insert(0, str(REPO))
 
 from benchmarks import streams as S  # noqa: E402
