@@ -40,4 +40,29 @@ say "pytest"
 "$PY" -m pytest -q -m "not slow" -p no:cacheprovider "$@"
 say "deploy/ checks"
 bash deploy/check.sh
+
+# The edge runtime on Raspberry Pi OS's userland (Debian bookworm arm64) under
+# qemu-user (deploy/README.md, "Testing on arm64"): 6-10 min, plus 5-10 min
+# the first time, to build the cached root. Exit 77 means this machine cannot
+# run it (not root, no binfmt_misc, no mirror): a loud warning, not a CI
+# failure. Any other failure fails CI. ARTOO_SKIP_ARM64=1 skips it on purpose.
+if [ "${ARTOO_SKIP_ARM64:-0}" = 1 ]; then
+  say "WARNING: ARTOO_SKIP_ARM64=1: deploy/check-arm64.sh NOT run; the edge runtime was NOT tested on arm64"
+else
+  say "deploy/check-arm64.sh (arm64 under qemu)"
+  arm64_log=$(mktemp)
+  rc=0
+  bash deploy/check-arm64.sh 2>&1 | tee "$arm64_log" || rc=$?
+  reason=$(sed -n 's/^WARNING: reason: //p' "$arm64_log" | tail -n 1)
+  rm -f "$arm64_log"
+  if [ "$rc" = 77 ]; then
+    say "WARNING: ######################################################################"
+    say "WARNING: deploy/check-arm64.sh could not run here (exit 77): ${reason:-see its output above}"
+    say "WARNING: the edge runtime was NOT tested on arm64; CI goes on without it"
+    say "WARNING: ######################################################################"
+  elif [ "$rc" != 0 ]; then
+    say "deploy/check-arm64.sh FAILED (exit $rc)"
+    exit "$rc"
+  fi
+fi
 say "done"
