@@ -116,7 +116,8 @@ def _encode(text: str, fec: int = framing.DEFAULT_LEVEL) -> list[int]:
         framing.frame_message(ids, 0, level=fec)
         return ids
     except VocabError as e:
-        raise CliError(f"{e} ({RULE})") from e
+        rule = f" ({RULE})" if "outside the Artoo vocabulary" in str(e) else ""
+        raise CliError(f"{e}{rule}") from e
     except ValueError as e:
         raise CliError(str(e)) from e
 
@@ -232,7 +233,7 @@ def _main(argv: list[str] | None) -> int:
         raise CliError(str(e)) from e
     if a.listen is not None:
         return _send_listening(a, key, lock)
-    tx = Transmitter(bundle=load_bundle(a.models, a.threads), gl_iters=a.gl_iters,
+    tx = Transmitter(bundle=load_bundle(a.models, a.threads, roles=("tts",)), gl_iters=a.gl_iters,
                      sender=0 if a.id is None else a.id, fec=a.fec, key=key)
     sr = tx.sample_rate
     gap = np.zeros(int(round(a.gap * sr)), np.float32)
