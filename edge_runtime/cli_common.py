@@ -55,15 +55,17 @@ def setup_logging(prog: str, verbosity: int) -> None:
     root.setLevel(level)
 
 
-def load_bundle(models_dir: str | None, threads: int = 1) -> Any:
-    """ModelBundle.load with every failure turned into a one-line CliError."""
+def load_bundle(models_dir: str | None, threads: int = 1,
+                roles: Sequence[str] = ("tts", "asr")) -> Any:
+    """ModelBundle.load (only the graphs in ``roles``) with every failure
+    turned into a one-line CliError."""
     try:
         from . import inference
     except ImportError as e:
         raise CliError(f"the model runtime is not available ({one_line(e)})") from e
     model_error = getattr(inference, "ModelError", RuntimeError)
     try:
-        return inference.ModelBundle.load(models_dir, threads=threads)
+        return inference.ModelBundle.load(models_dir, threads=threads, roles=roles)
     except model_error as e:
         raise CliError(one_line(e)) from e
     except (OSError, ValueError) as e:

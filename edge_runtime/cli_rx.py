@@ -358,7 +358,9 @@ def _main(argv: list[str] | None) -> int:
             from .seqstate import state_dir
 
             replay = str(state_dir() / f"replay-{'any' if a.id is None else a.id}.json")
-        bundle = load_bundle(a.models, a.threads)
+        # the receiver needs only the ASR; acknowledging also speaks
+        bundle = load_bundle(a.models, a.threads,
+                             roles=("asr",) if a.ack_device is None else ("tts", "asr"))
         rx = Receiver(bundle=bundle, my_id=a.id,
                       accept_from=a.accept_from, key=key, replay_state=replay)
         out = Output(a.json, a.show_invalid, a.exec_cmd, a.exec_timeout, a.exec_queue,

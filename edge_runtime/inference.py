@@ -12,6 +12,7 @@ were hashed are the bytes that are loaded.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import hashlib
 import json
 import os
@@ -22,26 +23,13 @@ from typing import Any, Sequence
 import numpy as np
 import onnxruntime as ort
 
-from .config import AUDIO
-from .vocab import TOKENS, VOCAB_SIZE, ctc_greedy
+from . import manifest as manifest_format
+from .config import AUDIO, AudioConfig, FrameConfig
+from .manifest import MANIFEST, ModelError
+from .vocab import VOCAB_SIZE, ctc_greedy
 
-MANIFEST = "artoo.json"
-FORMAT = "artoo-models"
-SUPPORTED_FORMAT_VERSION = 1
 ENV_VAR = "ARTOO_MODELS"
-# Front-end settings the graphs are tied to: a mismatch means another mel.
-_FRONT_END_KEYS = ("sample_rate", "n_fft", "hop", "n_mels", "f_min", "f_max")
-_IO = {
-    "tts": (["tokens"], ["mel", "durations"]),
-    "asr": (["mel"], ["logits"]),
-}
-
-
-class ModelError(Exception):
-    """The models cannot be found, verified or loaded. The message is one line."""
-
-    def __init__(self, message: object):
-        super().__init__(" ".join(str(message).split()))
+ROLES = ("tts", "asr")
 
 
 def _first_line(e: BaseException) -> str:
@@ -107,7 +95,8 @@ class ModelBundle:
     """The TTS and ASR onnxruntime sessions of one verified export."""
 
     def __init__(self, models_dir: Path, manifest: dict[str, Any], variant: str,
-                 tts: ort.InferenceSession, asr: ort.InferenceSession, threads: int):
+                 tts: ort.InferenceSession | None, asr: ort.InferenceSession | None,
+                 threads: int):
         self._dir = models_dir
         self._manifest = manifest
         self._variant = variant
@@ -118,23 +107,29 @@ class ModelBundle:
 
     # ------------------------------------------------------------------ loading
     @classmethod
-    def load(cls, models_dir: str | os.PathLike | None = None, threads: int = 1, quantized: bool = True) -> "ModelBundle":
+    def load(cls, models_dir: str | os.PathLike | None = None, threads: int = 1,
+             quantized: bool = True, roles: Sequence[str] = ROLES) -> "ModelBundle":
         """Read artoo.json, verify and load the graphs.
 
         quantized=True takes the int8 graphs, or the fp32 ones when the export
         has no int8 variant; quantized=False requires the fp32 graphs.
+        ``roles``: the graphs to load ("tts", "asr"); a receiver needs only
+        the ASR, a transmitter only the TTS.
         Raises ModelError (missing directory, manifest or graph; sha256
         mismatch; a graph onnxruntime rejects; a manifest this runtime cannot use).
         """
         if not isinstance(threads, int) or isinstance(threads, bool) or threads < 1:
             raise ValueError(f"threads must be a positive integer, not {threads!r}")
+        roles = tuple(roles)
+        if not roles or any(r not in ROLES for r in roles):
+            raise ValueError(f"roles must be a non-empty subset of {ROLES}, not {roles!r}")
         root = resolve_models_dir(models_dir)
         if not root.is_dir():
             raise ModelError(f"models directory not found: {root} (run artoo-export, or set ${ENV_VAR})")
         manifest = _read_manifest(root / MANIFEST)
         variant, graphs = _pick_variant(manifest, quantized, root / MANIFEST)
-        sessions = {}
-        for role in ("tts", "asr"):
+        sessions: dict[str, ort.InferenceSession | None] = {"tts": None, "asr": None}
+        for role in roles:
             entry = graphs.get(role)
             if not isinstance(entry, dict) or not isinstance(entry.get("file"), str) or not isinstance(entry.get("sha256"), str):
                 raise ModelError(f"{root / MANIFEST}: graphs.{variant}.{role} needs 'file' and 'sha256'")
@@ -156,6 +151,22 @@ class ModelBundle:
     @property
     def models_dir(self) -> Path:
         return self._dir
+
+    @property
+    def audio(self) -> AudioConfig:
+        """The export's audio settings (artoo.json "audio"); the keys the
+        graphs depend on equal the runtime's (checked at load)."""
+        return _config(AudioConfig, self._manifest["audio"])
+
+    @property
+    def frame(self) -> FrameConfig:
+        """The export's frame settings (artoo.json "frame")."""
+        return _config(FrameConfig, self._manifest["frame"])
+
+    @property
+    def roles(self) -> tuple[str, ...]:
+        """The graphs this bundle loaded."""
+        return tuple(r for r in ROLES if getattr(self, f"_{r}") is not None)
 
     @property
     def variant(self) -> str:
@@ -191,7 +202,7 @@ class ModelBundle:
             raise ValueError(f"ids must be a non-empty 1-D sequence, got shape {tokens.shape}")
         if tokens.min() < 0 or tokens.max() >= VOCAB_SIZE:
             raise ValueError(f"token id out of range 0..{VOCAB_SIZE - 1}")
-        mel, dur = self._tts.run(None, {"tokens": tokens[None]})
+        mel, dur = self._need("tts").run(None, {"tokens": tokens[None]})
         return np.ascontiguousarray(mel[0], dtype=np.float32), dur[0]
 
     def tts_mel(self, ids: Sequence[int]) -> np.ndarray:
@@ -206,12 +217,19 @@ class ModelBundle:
             x = x[0]
         if x.ndim != 2 or x.shape[1] != AUDIO.n_mels or x.shape[0] < 1:
             raise ValueError(f"mel must be (T, {AUDIO.n_mels}) with T >= 1, got shape {np.shape(mel)}")
-        logits = self._asr.run(None, {"mel": np.ascontiguousarray(x)[None]})[0][0]
+        logits = self._need("asr").run(None, {"mel": np.ascontiguousarray(x)[None]})[0][0]
         return _log_softmax(logits)
 
     def asr_greedy(self, mel: np.ndarray) -> list[int]:
         """Greedy CTC decode of a log-mel: token ids (blanks and repeats collapsed)."""
         return ctc_greedy(np.argmax(self.asr_logits(mel), axis=-1).tolist())
+
+    def _need(self, role: str) -> ort.InferenceSession:
+        sess = getattr(self, f"_{role}")
+        if sess is None:
+            raise ModelError(f"this ModelBundle was loaded without the {role.upper()} graph "
+                             f"(roles={self.roles}); load it with roles including {role!r}")
+        return sess
 
     @property
     def provenance(self) -> str:
@@ -231,29 +249,15 @@ class ModelBundle:
 
 
 # ---------------------------------------------------------------------- helpers
+def _config(cls: Any, values: dict[str, Any]) -> Any:
+    """A config dataclass from a manifest section: its known keys, the
+    runtime's defaults for keys an older export does not have."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    return cls(**{k: v for k, v in values.items() if k in names})
+
+
 def _read_manifest(path: Path) -> dict[str, Any]:
-    if not path.is_file():
-        raise ModelError(f"manifest not found: {path} (run artoo-export)")
-    try:
-        manifest = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError) as e:
-        raise ModelError(f"{path}: unreadable manifest: {_first_line(e)}") from e
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        raise ModelError(f"{path}: not an Artoo model manifest (format {FORMAT!r} expected)")
-    version = manifest.get("format_version")
-    if not isinstance(version, int) or version > SUPPORTED_FORMAT_VERSION or version < 1:
-        raise ModelError(f"{path}: manifest format_version {version!r}; this runtime reads up to {SUPPORTED_FORMAT_VERSION}")
-    if manifest.get("vocabulary") != TOKENS:
-        raise ModelError(f"{path}: the manifest's vocabulary differs from edge_runtime.vocab ({VOCAB_SIZE} tokens)")
-    audio = manifest.get("audio")
-    if not isinstance(audio, dict):
-        raise ModelError(f"{path}: manifest has no audio settings")
-    ours = AUDIO.to_dict()
-    diff = [k for k in _FRONT_END_KEYS if audio.get(k) != ours[k]]
-    if diff:
-        shown = ", ".join(f"{k} {audio.get(k)!r} != {ours[k]!r}" for k in diff)
-        raise ModelError(f"{path}: models were exported for another mel front end ({shown})")
-    return manifest
+    return manifest_format.read(path)
 
 
 def _pick_variant(manifest: dict[str, Any], quantized: bool, where: Path) -> tuple[str, dict]:
@@ -285,7 +289,7 @@ def _read_verified(path: Path, expected: str) -> bytes:
 def _check_io(sess: ort.InferenceSession, role: str, path: Path) -> None:
     ins = [i.name for i in sess.get_inputs()]
     outs = [o.name for o in sess.get_outputs()]
-    want_in, want_out = _IO[role]
+    want_in, want_out = manifest_format.io_names(role)
     if ins != want_in or outs != want_out:
         raise ModelError(f"{path}: {role.upper()} graph has inputs {ins} / outputs {outs}, expected {want_in} / {want_out}")
 

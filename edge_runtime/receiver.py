@@ -284,7 +284,7 @@ class Receiver:
         if bundle is None:
             from .inference import ModelBundle  # lazy: onnxruntime import is slow on a Pi
 
-            bundle = ModelBundle.load(models_dir, threads=threads)
+            bundle = ModelBundle.load(models_dir, threads=threads, roles=("asr",))
         self.bundle = bundle
         if int(sample_rate) <= 0:
             raise ValueError(f"sample_rate must be positive, got {sample_rate}")

@@ -58,7 +58,7 @@ class Transmitter:
         if bundle is None:
             from .inference import ModelBundle  # lazy: onnxruntime import is slow on a Pi
 
-            bundle = ModelBundle.load(models_dir, threads=threads)
+            bundle = ModelBundle.load(models_dir, threads=threads, roles=("tts",))
         self.bundle = bundle
         self.gl_iters = int(gl_iters)
         self.sample_rate = AUDIO.sample_rate

@@ -67,6 +67,7 @@ from onnxruntime.quantization import CalibrationDataReader  # noqa: E402
 from torch import nn  # noqa: E402
 
 from edge_runtime import vocab  # noqa: E402
+from edge_runtime import manifest as manifest_format  # noqa: E402
 from edge_runtime.config import AUDIO, FRAME  # noqa: E402
 from edge_runtime.mel import logmel, normalize_rms  # noqa: E402
 from edge_runtime.synth import synthesize  # noqa: E402
@@ -75,15 +76,15 @@ from .models import ASR, TTS, ASRConfig, TTSConfig  # noqa: E402
 
 log = logging.getLogger("artoo.export")
 
-FORMAT = "artoo-models"
-FORMAT_VERSION = 1
+# The format and the graphs' I/O contract are the runtime's (edge_runtime/manifest.py).
+FORMAT, FORMAT_VERSION, MANIFEST = manifest_format.FORMAT, manifest_format.SUPPORTED_FORMAT_VERSION, manifest_format.MANIFEST
+TTS_IO, ASR_IO = manifest_format.GRAPH_IO["tts"], manifest_format.GRAPH_IO["asr"]
 OPSET = 18
 # onnxruntime 1.16, the oldest the runtime's pyproject allows, reads ONNX IR <= 9
 # (the dynamo exporter writes 10 but uses nothing IR 10 added).
 IR_VERSION = 9
 EXPORTER = "torch.onnx.export(dynamo=True)"
 TOLERANCE = 1e-4  # fp32 ONNX vs torch, max abs
-MANIFEST = "artoo.json"
 TOKENS_FILE = "tokens.txt"
 CHECKPOINT_FILE = "artoo.pt"
 CHECKPOINT_KEEP = ("tts", "asr", "tts_cfg", "asr_cfg", "audio_cfg", "frame_cfg", "args", "step", "val",
@@ -107,9 +108,6 @@ QUANT_METHODS = {
     "static-qdq": "(c) static QDQ, int8 per-channel weights, uint8 activations, MinMax calibration on synthesizer data",
 }
 DEFAULT_INT8 = "dyn-matmul-u8-wconv"
-
-TTS_IO = {"inputs": {"tokens": ["int64", [1, "L"]]}, "outputs": {"mel": ["float32", [1, "T", AUDIO.n_mels]], "durations": ["int64", [1, "L"]]}}
-ASR_IO = {"inputs": {"mel": ["float32", [1, "T", AUDIO.n_mels]]}, "outputs": {"logits": ["float32", [1, "T_out", vocab.VOCAB_SIZE]]}, "out_frames": "(T - 1) // 4 + 1"}
 
 # Payload tokens the link carries: space, letters, digits, punctuation, commands.
 PAYLOAD_IDS = np.array([vocab.SPACE, *range(vocab.FIRST_LETTER, vocab.FIRST_RESERVED), *range(vocab.FIRST_COMMAND, vocab.VOCAB_SIZE)])

@@ -1,0 +1,93 @@
+"""models/artoo.json: the format, the graphs' I/O contract, and the settings
+a graph is tied to. Torch-free: the exporter writes with these definitions
+and the runtime reads with them (piper's voice.onnx.json, in spirit).
+
+A graph depends on some settings and not on others. The TTS graph emits mels
+of one front end, for at most ``max_tts_frames`` frames and
+``max_segment_tokens`` tokens; the ASR graph was trained on that front end,
+at one input level (``target_rms``) and on windows cut after one preamble and
+guard. Those keys must agree with the runtime (:data:`GRAPH_KEYS`); the
+others (Griffin-Lim iterations, fades, lead and tail silence, the detector's
+drift search) are the runtime's to choose.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from .config import AUDIO, FRAME
+from .vocab import TOKENS, VOCAB_SIZE
+
+MANIFEST = "artoo.json"
+FORMAT = "artoo-models"
+SUPPORTED_FORMAT_VERSION = 1
+
+# (dtype, shape) of every graph input and output; symbolic dims are strings.
+GRAPH_IO: dict[str, dict[str, Any]] = {
+    "tts": {"inputs": {"tokens": ["int64", [1, "L"]]},
+            "outputs": {"mel": ["float32", [1, "T", AUDIO.n_mels]],
+                        "durations": ["int64", [1, "L"]]}},
+    "asr": {"inputs": {"mel": ["float32", [1, "T", AUDIO.n_mels]]},
+            "outputs": {"logits": ["float32", [1, "T_out", VOCAB_SIZE]]},
+            "out_frames": "(T - 1) // 4 + 1"},
+}
+
+GRAPH_KEYS: dict[str, tuple[str, ...]] = {
+    "audio": ("sample_rate", "n_fft", "hop", "n_mels", "f_min", "f_max", "target_rms"),
+    "frame": ("preamble_s", "preamble_f0", "preamble_f1", "guard_s", "max_tts_frames",
+              "max_segment_tokens"),
+}
+_RUNTIME = {"audio": AUDIO.to_dict(), "frame": FRAME.to_dict()}
+
+
+class ModelError(Exception):
+    """The models cannot be found, verified or loaded (artoo.json missing,
+    unreadable, or disagreeing with this runtime). The message is one line."""
+
+    def __init__(self, message: object):
+        super().__init__(" ".join(str(message).split()))
+
+
+def io_names(role: str) -> tuple[list[str], list[str]]:
+    """(input names, output names) of a graph, in order."""
+    io = GRAPH_IO[role]
+    return list(io["inputs"]), list(io["outputs"])
+
+
+def read(path: str | Path) -> dict[str, Any]:
+    """Load and check artoo.json (format, version, vocabulary, the settings
+    the graphs depend on). Raises ModelError."""
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(f"manifest not found: {path} (run artoo-export)")
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise ModelError(f"{path}: unreadable manifest: {first}") from e
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise ModelError(f"{path}: not an Artoo model manifest (format {FORMAT!r} expected)")
+    version = manifest.get("format_version")
+    if not isinstance(version, int) or version > SUPPORTED_FORMAT_VERSION or version < 1:
+        raise ModelError(f"{path}: manifest format_version {version!r}; this runtime reads "
+                            f"up to {SUPPORTED_FORMAT_VERSION}")
+    if manifest.get("vocabulary") != TOKENS:
+        raise ModelError(f"{path}: the manifest's vocabulary differs from edge_runtime.vocab "
+                            f"({VOCAB_SIZE} tokens)")
+    check_settings(manifest, path)
+    return manifest
+
+
+def check_settings(manifest: dict[str, Any], where: object = MANIFEST) -> None:
+    """Refuse a manifest whose graph-bound settings differ from the runtime's."""
+    for section, keys in GRAPH_KEYS.items():
+        got = manifest.get(section)
+        if not isinstance(got, dict):
+            raise ModelError(f"{where}: manifest has no {section} settings")
+        ours = _RUNTIME[section]
+        diff = [k for k in keys if got.get(k) != ours[k]]
+        if diff:
+            shown = ", ".join(f"{section}.{k} {got.get(k)!r} != {ours[k]!r}" for k in diff)
+            raise ModelError(f"{where}: the graphs were exported for other settings than "
+                                f"this runtime's ({shown}); re-export, or use the matching runtime")
