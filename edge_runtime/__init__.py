@@ -4,13 +4,13 @@
 are imported lazily, so ``import edge_runtime`` stays cheap.
 
 The exceptions a caller may want to catch, also imported on first use (none
-of them imports onnxruntime except ``ModelError``, which lives with it):
+of them imports onnxruntime):
 
     AudioIOError   an audio file or device problem (edge_runtime.audio_io)
     VocabError     text that cannot be expressed in the vocabulary (a ValueError)
     DeliveryError  a reliable send that no acknowledgement confirmed (edge_runtime.link)
     KeyError_      a key file that cannot be used (edge_runtime.auth; a ValueError)
-    ModelError     the models cannot be found, verified or loaded (edge_runtime.inference)
+    ModelError     the models cannot be found, verified or loaded (edge_runtime.manifest; also edge_runtime.inference.ModelError)
 """
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ __all__ = ["Transmitter", "Receiver", "Message",
 
 _LAZY = {"Transmitter": "transmitter", "Receiver": "receiver", "Message": "receiver",
          "AudioIOError": "audio_io", "VocabError": "vocab", "DeliveryError": "link",
-         "KeyError_": "auth", "ModelError": "inference"}
+         "KeyError_": "auth", "ModelError": "manifest"}
 
 
 def __getattr__(name: str) -> Any:

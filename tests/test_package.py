@@ -1,6 +1,6 @@
 """The package's public names: the exceptions a caller catches are exported
 from ``edge_runtime`` itself, lazily, so ``import edge_runtime`` (and any of
-them but ModelError) still costs no onnxruntime import."""
+them) still costs no onnxruntime import."""
 from __future__ import annotations
 
 import os
@@ -12,7 +12,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 EXCEPTIONS = {"AudioIOError": "audio_io", "VocabError": "vocab", "DeliveryError": "link",
-              "KeyError_": "auth", "ModelError": "inference"}
+              "KeyError_": "auth", "ModelError": "manifest"}
 
 
 @pytest.mark.parametrize("name, module", sorted(EXCEPTIONS.items()))
@@ -33,8 +33,11 @@ def test_import_and_the_light_exceptions_do_not_load_onnxruntime():
             "from edge_runtime import AudioIOError, VocabError, DeliveryError, KeyError_\n"
             "assert 'onnxruntime' not in sys.modules, 'the exceptions'\n"
             "from edge_runtime import ModelError\n"
+            "assert 'onnxruntime' not in sys.modules, 'ModelError'\n"
+            "import edge_runtime.inference as inf\n"
+            "assert inf.ModelError is ModelError\n"
             "print(ModelError.__module__)\n")
     r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
                        env={**os.environ, "PYTHONPATH": str(REPO)}, timeout=60)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.strip() == "edge_runtime.inference"
+    assert r.stdout.strip() == "edge_runtime.manifest"
