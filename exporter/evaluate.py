@@ -423,8 +423,8 @@ class WhisperSystem:
         self.link = WhisperLink(cpu_threads=threads)
         self.link.load()
 
-    def reference(self, ids):
-        return vocab.encode(self.norm(vocab.decode(ids)), strict=False)
+    def reference(self, ids):  # spoken-text normalisation, both sides (baselines.speech_text)
+        return vocab.encode(self.link.reference(vocab.decode(ids)), strict=False)
 
     def transmit(self, ids):
         text = vocab.decode(ids)
@@ -435,7 +435,7 @@ class WhisperSystem:
     def receive(self, tx, cond, rngs, i):
         y, _ = wave_channel(cond, tx.items[0][1], rngs(0), i)
         raw = self.link.transcribe_raw(y)
-        text = self.norm(raw)
+        text = self.link.to_message(raw, y)  # "command stop" -> <STOP>, normalised
         if not text:
             return [], False, {"text": raw}
         return vocab.encode(text, strict=False), True, {"text": raw}

@@ -12,8 +12,13 @@ push any of them through the same channel simulator as Artoo::
 * ``receive(wav16k)``      -> ``str | None`` (None = silent drop)
 * ``chars_per_second(text)`` -> characters per second of transmitted audio
 
-Robot command tokens such as ``<STOP>`` are sent as literal text by these
-peers; the caller decides how to map them.
+Robot command tokens such as ``<STOP>`` are sent as literal text by
+GGWave; WhisperLink speaks them as words behind a carrier ("command stop")
+and maps the transcript back to tokens (``speech_text``).
+
+The shared pieces (``SAMPLE_RATE``, ``BaselineLink``, ``chars_per_second``)
+live in ``common``; the adapter modules import them from there, never from
+this package's ``__init__``.
 
 The heavy third-party imports (``ggwave``, ``faster_whisper``) happen only
 when a link is constructed, so importing this package is cheap and works
@@ -22,11 +27,7 @@ without them installed.  ``exporter/baselines/setup.sh`` installs them.
 
 from __future__ import annotations
 
-from typing import Optional, Protocol, runtime_checkable
-
-import numpy as np
-
-SAMPLE_RATE = 16000
+from .common import SAMPLE_RATE, BaselineLink, chars_per_second
 
 __all__ = [
     "SAMPLE_RATE",
@@ -37,26 +38,6 @@ __all__ = [
     "ggwave_available",
     "whisper_available",
 ]
-
-
-@runtime_checkable
-class BaselineLink(Protocol):
-    """Structural interface every peer system implements."""
-
-    name: str
-
-    def transmit(self, text: str) -> np.ndarray:  # pragma: no cover - protocol
-        ...
-
-    def receive(self, wav16k: np.ndarray) -> Optional[str]:  # pragma: no cover
-        ...
-
-
-def chars_per_second(link: BaselineLink, text: str) -> float:
-    """Characters of ``text`` per second of audio that ``link`` sends for it."""
-    wav = link.transmit(text)
-    seconds = len(wav) / float(SAMPLE_RATE)
-    return len(text) / seconds if seconds > 0 else float("inf")
 
 
 def __getattr__(name: str):  # lazy re-exports (PEP 562)

@@ -25,7 +25,7 @@ from math import gcd
 from typing import Optional, Union
 
 import numpy as np
-from . import SAMPLE_RATE
+from .common import SAMPLE_RATE
 
 
 def _resample_poly(x, up, down):
