@@ -120,14 +120,9 @@ def in_area(comp: list[str], area: str) -> bool:
     return any(area_of(m) == area for m in comp)
 
 
-# exporter/baselines is checked on its own so that its known cycle (its
-# __init__ <-> ggwave_link / whisper_link, being fixed separately, issue 11)
-# is the only case marked; every other area must have none.
+# exporter/baselines is its own area (its __init__ and the link modules once
+# imported each other; they now share exporter/baselines/common.py).
 AREAS = ("edge_runtime", "exporter", "exporter.baselines", "benchmarks")
-_BASELINES_XFAIL = pytest.mark.xfail(
-    reason="known cycle exporter.baselines <-> exporter.baselines.ggwave_link / whisper_link "
-           "(the package __init__ and the link modules import each other; fix in progress, issue 11)",
-    strict=False)
 
 
 @pytest.fixture(scope="module")
@@ -138,7 +133,7 @@ def graph() -> dict[str, set[str]]:
 @pytest.mark.parametrize("area", [
     "edge_runtime",
     "exporter",
-    pytest.param("exporter.baselines", marks=_BASELINES_XFAIL),
+    "exporter.baselines",
     "benchmarks",
 ])
 def test_no_import_cycles(graph, area):
