@@ -43,6 +43,7 @@ import os
 import shlex
 import shutil
 import signal
+import stat
 import subprocess
 import sys
 import time
@@ -451,6 +452,18 @@ def run_tx(argv: list[str], env: dict) -> int:
     return 127  # not reached
 
 
+def _tell_socket_client(message: str) -> None:
+    """tx runs with the connection as stdout (StandardOutput=socket): the
+    client gets the reason as a JSON line instead of a bare hang-up."""
+    try:
+        if not stat.S_ISSOCK(os.fstat(1).st_mode):
+            return
+        sys.stdout.write(json.dumps({"error": f"artoo-service: {message}", "exit": EXIT_USAGE}) + "\n")
+        sys.stdout.flush()
+    except (OSError, ValueError):
+        pass
+
+
 def main(args: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="artoo-service", description=__doc__.split("\n")[0])
     ap.add_argument("tool", choices=("rx", "tx"))
@@ -465,6 +478,8 @@ def main(args: list[str] | None = None) -> int:
         cfg = load_config(ns.config)
     except ConfigError as exc:
         log(f"error: {exc}")
+        if ns.tool == "tx" and not ns.print_argv:
+            _tell_socket_client(str(exc))
         return EXIT_USAGE
     argv = build_argv(ns.tool, cfg, ns.prefix)
     env = dict(os.environ)

@@ -190,3 +190,22 @@ def test_stdin_reader_takes_a_regular_file(tmp_path):
             assert list(cli_tx._stdin_lines(0.5)) == ["go", "<STOP>"]
         finally:
             sys.stdin = old
+
+
+def test_a_broken_config_is_told_to_the_socket_client(tmp_path):
+    import json
+    import socket
+
+    cfg = tmp_path / "artoo.toml"
+    cfg.write_text("[tx]\nfec = 9\n")
+    ours, theirs = socket.socketpair()
+    env = dict(os.environ, STATE_DIRECTORY=str(tmp_path), ARTOO_CONFIG=str(cfg))
+    with ours, theirs:
+        r = subprocess.run([sys.executable, str(WRAPPER), "tx", "--prefix", str(tmp_path)],
+                           env=env, stdin=theirs, stdout=theirs, stderr=subprocess.PIPE,
+                           text=True, timeout=30)
+        theirs.close()
+        got = ours.makefile().readline()
+    assert r.returncode == 2 and "tx.fec" in r.stderr
+    line = json.loads(got)
+    assert line["exit"] == 2 and "tx.fec: expected 1, 2 or 3" in line["error"]
