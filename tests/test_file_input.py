@@ -4,7 +4,7 @@ anything is allocated for them."""
 from __future__ import annotations
 
 import json
-import resource
+import os
 import struct
 import subprocess
 import sys
@@ -105,14 +105,18 @@ def test_input_memory_is_bounded(tmp_path):
                 at = sr if i == 0 else len(x) - len(m) - sr
                 x[at:at + len(m)] += m[:, None]
             f.write(x)
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    r = subprocess.run([sys.executable, "-m", "edge_runtime.cli_rx", "--input", str(p), "--json"],
-                       capture_output=True, text=True, timeout=600, cwd=REPO)
-    peak_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    assert r.returncode == 0, r.stderr
-    got = [json.loads(x) for x in r.stdout.splitlines()]
+    out, err = tmp_path / "out", tmp_path / "err"
+    with open(out, "w") as fo, open(err, "w") as fe:
+        proc = subprocess.Popen([sys.executable, "-m", "edge_runtime.cli_rx", "--input", str(p),
+                                 "--json"], stdout=fo, stderr=fe, cwd=REPO)
+        # wait4: the rusage of this child alone (RUSAGE_CHILDREN would be the
+        # maximum over every child this test session ever started)
+        _, status, usage = os.wait4(proc.pid, 0)
+        proc.returncode = os.waitstatus_to_exitcode(status)
+    peak_kb = usage.ru_maxrss
+    assert proc.returncode == 0, err.read_text()
+    got = [json.loads(x) for x in out.read_text().splitlines()]
     assert [g["text"] for g in got] == ["<STOP> first"] * 2
     assert got[0]["start_s"] == pytest.approx(1.0, abs=0.3)
     assert got[1]["start_s"] == pytest.approx(600 - 1 - len(m) / sr, abs=0.3)
-    if peak_kb > before:         # ru_maxrss of children is the max over all of them
-        assert peak_kb / 1024 < 150, f"peak RSS {peak_kb / 1024:.0f} MB"
+    assert peak_kb / 1024 < 150, f"peak RSS {peak_kb / 1024:.0f} MB"
