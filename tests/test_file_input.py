@@ -4,7 +4,6 @@ anything is allocated for them."""
 from __future__ import annotations
 
 import json
-import os
 import struct
 import subprocess
 import sys
@@ -15,7 +14,6 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from edge_runtime import audio_io
 from edge_runtime.audio_io import AudioIOError, StreamResampler, iter_audio, load_wav, resample
 
 REPO = Path(__file__).resolve().parents[1]
@@ -87,6 +85,7 @@ def test_an_honest_long_silent_flac_is_not_refused(tmp_path):
 
 
 @pytest.mark.skipif(not (REPO / "models" / "artoo.json").exists(), reason="no shipped models")
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="VmHWM is Linux's")
 def test_input_memory_is_bounded(tmp_path):
     """10 minutes of 48 kHz stereo (110 MB as PCM16, 460 MB as float32): a
     message near each end decodes and the peak RSS stays under 150 MB."""
@@ -105,17 +104,20 @@ def test_input_memory_is_bounded(tmp_path):
                 at = sr if i == 0 else len(x) - len(m) - sr
                 x[at:at + len(m)] += m[:, None]
             f.write(x)
-    out, err = tmp_path / "out", tmp_path / "err"
-    with open(out, "w") as fo, open(err, "w") as fe:
-        proc = subprocess.Popen([sys.executable, "-m", "edge_runtime.cli_rx", "--input", str(p),
-                                 "--json"], stdout=fo, stderr=fe, cwd=REPO)
-        # wait4: the rusage of this child alone (RUSAGE_CHILDREN would be the
-        # maximum over every child this test session ever started)
-        _, status, usage = os.wait4(proc.pid, 0)
-        proc.returncode = os.waitstatus_to_exitcode(status)
-    peak_kb = usage.ru_maxrss
-    assert proc.returncode == 0, err.read_text()
-    got = [json.loads(x) for x in out.read_text().splitlines()]
+    # The child reports its own high-water mark (VmHWM, which starts afresh at
+    # exec): rusage would include the forked copy of this test process.
+    code = ("import sys\n"
+            "from edge_runtime import cli_rx\n"
+            "rc = cli_rx.main(sys.argv[1:])\n"
+            "hwm = [ln for ln in open('/proc/self/status') if ln.startswith('VmHWM')]\n"
+            "sys.stderr.write('VmHWM ' + hwm[0].split()[1] + '\\n')\n"
+            "sys.exit(rc)\n")
+    r = subprocess.run([sys.executable, "-c", code, "--input", str(p), "--json"],
+                       capture_output=True, text=True, timeout=600, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    peak_kb = int(r.stderr.rsplit("VmHWM ", 1)[1].split()[0])
+    out_lines = r.stdout.splitlines()
+    got = [json.loads(x) for x in out_lines]
     assert [g["text"] for g in got] == ["<STOP> first"] * 2
     assert got[0]["start_s"] == pytest.approx(1.0, abs=0.3)
     assert got[1]["start_s"] == pytest.approx(600 - 1 - len(m) / sr, abs=0.3)
