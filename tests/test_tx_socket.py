@@ -69,6 +69,15 @@ def fake_tx(tmp_path):
     return cmd, env, log
 
 
+def wait_for(pred, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return False
+
+
 def events(log: Path) -> list[tuple[str, str, float]]:
     return [(e[0], e[1], float(e[2])) for e in (ln.split() for ln in log.read_text().splitlines())]
 
@@ -86,7 +95,8 @@ def test_an_idle_connection_blocks_nobody(fake_tx):
     a = subprocess.Popen(cmd, env=env, stdin=subprocess.PIPE, stderr=subprocess.DEVNULL)
     a.stdin.write(b"first\n")
     a.stdin.flush()                              # ...and the client stays connected
-    time.sleep(0.1)
+    # the second sender arrives while the first message is playing
+    assert wait_for(lambda: log.exists() and "start first" in log.read_text(), 30)
     b = subprocess.Popen(cmd, env=env, stdin=subprocess.PIPE, stderr=subprocess.DEVNULL)
     b.communicate(b"second\n", timeout=30)
     assert b.returncode == 0
