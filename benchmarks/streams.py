@@ -247,11 +247,15 @@ class Condition:
     clip: float | None = None     # hard clip level (the token audio peaks at 0.9)
     rt60: float | None = None     # synthetic diffuse tail (exporter.channel.exp_rir), tail energy = direct
     noise_file: str | None = None # one real recording instead of the loop over all 12
+    sim_room_m: float | None = None  # simulated shoebox (channel.shoebox_rir), speaker-mic distance
+    sim_rt60: tuple[float, float] = (0.3, 0.8)   # its RT60 range, drawn per message
 
     def describe(self) -> str:
         bits = []
         if self.room:
             bits.append("measured rooms")
+        if self.sim_room_m:
+            bits.append(f"sim. room {self.sim_room_m:g} m")
         if self.rt60:
             bits.append(f"diffuse RT60 {self.rt60:g} s")
         if self.noise_file:
@@ -276,6 +280,10 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     Condition("drift-2%", snr_db=10.0, drift=-0.02),
     Condition("clip", snr_db=10.0, clip=0.25),
     Condition("reverb_rt60_2.5s", rt60=2.5),
+    # Simulated rooms (pyroomacoustics image source, RT60 0.3-0.8 s, a small
+    # speaker's band) with real noise: issue "Codec v2"'s room rows.
+    Condition("simroom_1m_real_10dB", snr_db=10.0, noise="real", sim_room_m=1.0),
+    Condition("simroom_3m_real_5dB", snr_db=5.0, noise="real", sim_room_m=3.0),
 ]}
 
 
@@ -334,6 +342,8 @@ class Synth:
 
     def __init__(self, tx: Any) -> None:
         self.tx = tx
+        prof = getattr(tx, "profile", None)
+        self.frame = prof.frame if prof is not None else FRAME
         self._cache: dict[tuple[int, ...], tuple[np.ndarray, int]] = {}
         self._next_seq = 0
 
@@ -344,7 +354,7 @@ class Synth:
         if hit is None:
             wav = self.tx.synthesize_ids(list(key), seq=self._next_seq)
             self._next_seq = self.tx.last_seq + 1
-            end = len(wav) - int(round(FRAME.tail_s * SR))   # the transmission's tail
+            end = len(wav) - int(round(self.frame.tail_s * SR))   # the transmission's tail
             hit = (wav, end)
             self._cache[key] = hit
         return hit
@@ -360,7 +370,7 @@ def build_stream(synth: Synth, texts: Sequence[str], cond: Condition, seed: int 
     pieces: list[tuple[int, np.ndarray]] = []
     sent: list[Sent] = []
     pos = int(LEAD_IN_S * SR)
-    off = int(round(FRAME.lead_s * SR))       # transmission start -> chirp start
+    off = int(round(synth.frame.lead_s * SR))       # transmission start -> chirp start
     for k, msg in enumerate(texts):
         text = msg if isinstance(msg, str) else vocab.decode(msg)
         wav, end = synth(msg)
@@ -373,6 +383,11 @@ def build_stream(synth: Synth, texts: Sequence[str], cond: Condition, seed: int 
             wav = _fftconv(wav, load_rir(rir))
             # Every reverberant transmission at the dry one's active power, so the
             # SNR holds per message whatever the room's gain.
+            wav = wav * np.float32(np.sqrt(dry / max(ch.active_power(wav), 1e-20)))
+        if cond.sim_room_m:
+            dry = ch.active_power(wav)
+            h = ch.shoebox_rir(float(rng.uniform(*cond.sim_rt60)), cond.sim_room_m, rng)
+            wav = _fftconv(ch.small_speaker(wav), h)
             wav = wav * np.float32(np.sqrt(dry / max(ch.active_power(wav), 1e-20)))
         if cond.rt60:
             dry = ch.active_power(wav)
@@ -542,12 +557,14 @@ def run_noise_only(bundle: Any, seconds: float = 60.0, seed: int = 0) -> dict:
 
 def run_all(n: int = 100, seed: int = 0, models_dir: str | None = None,
             conditions: Sequence[str] | None = None, noise_s: float = 60.0,
-            bundle: Any = None, log: Any = None, fec: int = 2,
-            random_frac: float = 0.5) -> dict:
+            bundle: Any = None, log: Any = None, fec: int | None = None,
+            random_frac: float = 0.5, profile: str = "normal") -> dict:
     from edge_runtime import Transmitter
 
     bundle = bundle if bundle is not None else load_bundle(models_dir)
-    synth = Synth(Transmitter(bundle=bundle, fec=fec))
+    tx = Transmitter(bundle=bundle, fec=fec, profile=profile)
+    fec = tx.fec
+    synth = Synth(tx)
     texts = test_payloads(n, seed, random_frac=random_frac)
     results = []
     for cond in resolve_conditions(conditions):
@@ -560,7 +577,7 @@ def run_all(n: int = 100, seed: int = 0, models_dir: str | None = None,
                 f"{time.perf_counter() - t0:.0f} s")
     noise = run_noise_only(bundle, noise_s, seed) if noise_s > 0 else None
     models = getattr(bundle, "manifest", {}) or {}
-    return dict(n=n, seed=seed, fec=fec, random_frac=random_frac, models=str(getattr(bundle, "models_dir", "")),
+    return dict(n=n, seed=seed, fec=fec, profile=tx.profile.name, random_frac=random_frac, models=str(getattr(bundle, "models_dir", "")),
                 checkpoint=(models.get("checkpoint") or {}), provenance=getattr(bundle, "provenance", None),
                 conditions=results, noise=noise)
 
@@ -574,7 +591,8 @@ def format_report(res: dict) -> str:
     lines = []
     ck = res.get("checkpoint") or {}
     lines.append(f"Artoo streams: {res['n']} messages per condition "
-                 f"({100 * res.get('random_frac', 0):.0f}% uniformly random payloads), --fec {res.get('fec')}, "
+                 f"({100 * res.get('random_frac', 0):.0f}% uniformly random payloads), "
+                 f"--profile {res.get('profile', 'normal')} --fec {res.get('fec')}, "
                  f"seed {res['seed']}, "
                  f"models {res['models']} ({res.get('provenance') or 'step ' + str(ck.get('step', '?'))})")
     hdr = (f"{'condition':<22} {'channel':<38} {'N':>4} {'EM':>7} {'wrong':>7} {'dup':>4} "
@@ -631,7 +649,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--conditions", default=None,
                     help="comma-separated subset of: " + ", ".join(CONDITIONS).replace("%", "%%"))
     ap.add_argument("--noise-s", type=float, default=60.0, help="seconds of noise alone (0: skip)")
-    ap.add_argument("--fec", type=int, default=2, choices=(1, 2, 3), help="transmitter FEC level (default 2)")
+    ap.add_argument("--profile", default="normal", choices=("fast", "normal", "robust"),
+                    help="transmitter speaking-rate profile (default normal)")
+    ap.add_argument("--fec", type=int, default=None, choices=(1, 2, 3),
+                    help="transmitter FEC level (default: the profile's)")
     ap.add_argument("--random-frac", type=float, default=0.5,
                     help="share of uniformly random payloads beside corpus messages (default 0.5)")
     ap.add_argument("--json", metavar="FILE", help="also write the full results as JSON")
@@ -645,7 +666,7 @@ def main(argv: list[str] | None = None) -> int:
     log = None if a.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     t0 = time.perf_counter()
     res = run_all(a.n, a.seed, a.models, conds, a.noise_s, log=log, fec=a.fec,
-                  random_frac=a.random_frac)
+                  random_frac=a.random_frac, profile=a.profile)
     res["wall_s"] = time.perf_counter() - t0
     print(format_report(res))
     if a.json:

@@ -66,7 +66,7 @@ VALUE_FLAGS = {
     "rx": {"input_gain": ("--gain", "--input-gain"), "id": ("--id",), "key": ("--key",),
            "accept_from": ("--accept-from",)},
     "tx": {"volume": ("--volume",), "id": ("--id",), "key": ("--key",), "fec": ("--fec",),
-           "to": ("--to",)},
+           "to": ("--to",), "profile": ("--profile",)},
 }
 MODEL_FLAGS = ("--models", "--model-dir", "--models-dir")
 
@@ -136,6 +136,8 @@ SCHEMA = {
     "extra_args": (_args, 'a list of strings such as ["--threads", "2"], or one string '
                           "split like a shell command line (balanced quotes)"),
     "fec": (lambda v: _is_int(v) and v in (1, 2, 3), "1, 2 or 3"),
+    "profile": (lambda v: isinstance(v, str) and v in ("fast", "normal", "robust"),
+                '"fast", "normal" or "robust"'),
     "to": (_robot_id(62), 'a robot id 0..62 (an integer), or "" for broadcast'),
     "reliable": (lambda v: isinstance(v, bool), "true or false"),
     "volume": (lambda v: _is_number(v) and 0.0 <= v <= 1.0, "a number 0.0..1.0"),
@@ -143,7 +145,7 @@ SCHEMA = {
 _SHARED = ("device", "id", "key", "models_dir", "extra_args")
 SECTION_KEYS = {
     "rx": _SHARED + ("accept_from", "input_gain", "output", "exec", "ack"),
-    "tx": _SHARED + ("fec", "to", "reliable", "volume"),
+    "tx": _SHARED + ("fec", "profile", "to", "reliable", "volume"),
 }
 # Top-level settings apply to both directions, so any key may stand there.
 TOP_KEYS = tuple(SCHEMA)

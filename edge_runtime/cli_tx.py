@@ -5,6 +5,7 @@
     echo "<STOP> go" | artoo-tx -         one message per line of standard input
     artoo-tx --out m.wav "<STOP> go"      write 16 kHz PCM16 instead of playing
     artoo-tx --id 1 --to 2 "<GOTO> bay 3" from robot 1 to robot 2 (default: broadcast)
+    artoo-tx --profile fast "<GO> 3"      speak 2x faster (30 ms chips; quiet, near rooms)
     artoo-tx --fec 3 "<STOP>"             strongest error correction (slower on the air)
     artoo-tx --list-commands              the <CMD> tokens, one per line (--json: an array)
     artoo-tx --id 1 --to 2 --reliable --device sink --listen monitor "<GOTO> bay 3"
@@ -24,6 +25,12 @@ Every message gets a new sequence number from a small state file per sender
 id ($ARTOO_STATE_DIR, else ~/.local/state/artoo), so sending the same text
 twice delivers it twice. FEC levels: 1 light (shortest), 2 default, 3 strong
 (about 2x the air time of the payload, for noise at -10 dB and long echoes).
+
+Speaking-rate profiles (--profile; every receiver decodes all of them):
+fast 30 ms chips and FEC 1, the most symbols a second, for near, quiet
+rooms; normal (default) 60 ms chips and FEC 2; robust 90 ms chips and FEC 2,
+more energy per token for far rooms, long echoes and loud noise. --fec
+overrides the profile's level.
 
 Text rule: `<CMD>` tokens (e.g. <STOP>, <LEFT>) are matched case-insensitively,
 letters are case-folded, accents are stripped (é -> e), whitespace runs become
@@ -45,7 +52,7 @@ from typing import Iterator
 import numpy as np
 
 from . import audio_io
-from . import framing
+from . import framing, profiles
 from .playlock import PlayLock
 from .cli_common import (ArgumentParser, CliError, add_common_args, add_link_args, load_bundle,
                          load_key, one_line, positive_float, robot_id, run_main, setup_logging)
@@ -73,7 +80,10 @@ def build_parser() -> ArgumentParser:
                                         "(default 1.0 = as generated)")
     p.add_argument("--to", type=robot_id("--to"), default=None, metavar="N",
                    help="destination robot id 0..62 (default: broadcast to all)")
-    p.add_argument("--fec", type=int, choices=framing.LEVELS, default=framing.DEFAULT_LEVEL,
+    p.add_argument("--profile", choices=list(profiles.PROFILES), default=profiles.DEFAULT_PROFILE,
+                   help="speaking rate: fast (30 ms chips), normal (60 ms, default) or robust "
+                        "(90 ms); receivers need no setting")
+    p.add_argument("--fec", type=int, choices=framing.LEVELS, default=None,
                    help=f"error-correction level: 1 light, 2 default, 3 strong (default {framing.DEFAULT_LEVEL})")
     p.add_argument("--reliable", action="store_true",
                    help="wait for the destination's acknowledgement and retransmit (needs --to "
@@ -106,14 +116,15 @@ RULE = ("allowed: letters a-z (case and accents are folded), digits, space, "
         "punctuation .,!?-:;'\"()/@#_+ and <CMD> tokens such as <STOP>")
 
 
-def _encode(text: str, fec: int = framing.DEFAULT_LEVEL) -> list[int]:
+def _encode(text: str, fec: int = framing.DEFAULT_LEVEL,
+            profile: profiles.Profile = profiles.get()) -> list[int]:
     """Tokenise and check that the message can be framed (length) without
     touching the sequence state."""
     from .transmitter import Transmitter
 
     try:
         ids = Transmitter.encode(text)
-        framing.frame_message(ids, 0, level=fec)
+        framing.frame_message(ids, 0, level=fec, max_tokens=profile.max_segment_tokens)
         return ids
     except VocabError as e:
         rule = f" ({RULE})" if "outside the Artoo vocabulary" in str(e) else ""
@@ -199,6 +210,9 @@ def _main(argv: list[str] | None) -> int:
         p.error("'-' (standard input) may be given only once")
     if a.gl_iters < 1 or a.threads < 1:
         p.error("--gl-iters and --threads must be >= 1")
+    a.profile = profiles.get(a.profile)
+    if a.fec is None:
+        a.fec = a.profile.fec
     if a.reliable and a.to is None:
         p.error("--reliable needs --to (broadcasts are never acknowledged)")
     if a.reliable and a.listen is None:
@@ -215,7 +229,7 @@ def _main(argv: list[str] | None) -> int:
     for i, t in enumerate(a.text):
         if t != "-":
             try:
-                _encode(t, a.fec)
+                _encode(t, a.fec, a.profile)
             except CliError as e:
                 where = f"message {i + 1}: " if len(a.text) > 1 else ""
                 raise CliError(f"{where}{one_line(e)}") from e
@@ -234,14 +248,14 @@ def _main(argv: list[str] | None) -> int:
     if a.listen is not None:
         return _send_listening(a, key, lock)
     tx = Transmitter(bundle=load_bundle(a.models, a.threads, roles=("tts",)), gl_iters=a.gl_iters,
-                     sender=0 if a.id is None else a.id, fec=a.fec, key=key)
+                     sender=0 if a.id is None else a.id, fec=a.fec, key=key, profile=a.profile)
     sr = tx.sample_rate
     gap = np.zeros(int(round(a.gap * sr)), np.float32)
     parts: list[np.ndarray] = []
     sent = bad = 0
     for label, text in _messages(a.text, a.idle_timeout):
         try:
-            ids = _encode(text, a.fec)
+            ids = _encode(text, a.fec, a.profile)
         except CliError as e:
             print(f"{PROG}: error: {label}: {one_line(e)}", file=sys.stderr)
             bad += 1
@@ -284,13 +298,13 @@ def _send_listening(a: argparse.Namespace, key, lock: PlayLock) -> int:
 
     audio_io.find_device(a.listen, kind="input")          # unknown device: exit 2
     link = Link(0 if a.id is None else a.id, mic=a.listen, speaker=a.device, key=key,
-                fec=a.fec, retries=a.retries, bundle=load_bundle(a.models, a.threads),
+                fec=a.fec, profile=a.profile, retries=a.retries, bundle=load_bundle(a.models, a.threads),
                 volume=a.volume, ack=False, play=lock.wrap(audio_io.play))
     failed = bad = sent = 0
     try:
         for label, text in _messages(a.text, a.idle_timeout):
             try:
-                _encode(text, a.fec)
+                _encode(text, a.fec, a.profile)
             except CliError as e:
                 print(f"{PROG}: error: {label}: {one_line(e)}", file=sys.stderr)
                 bad += 1

@@ -170,9 +170,10 @@ def erasure_steps(c: int) -> list[int]:
 
 
 def max_payload(level: int, *, segmented: bool = False, last: bool = True,
-                auth: bool = False) -> int:
-    """Payload tokens that fit in one segment of this kind."""
-    d_max = max(DATA_LENGTH[level].values())
+                auth: bool = False, max_tokens: int = MAX_SEGMENT_TOKENS) -> int:
+    """Payload tokens that fit in one segment of this kind, ``max_tokens``
+    SOS..EOS at most (a slow profile's is below MAX_SEGMENT_TOKENS)."""
+    d_max = max(d for n, d in DATA_LENGTH[level].items() if n + 2 <= max_tokens)
     extra = (SEG_HEADER if segmented else SINGLE_HEADER)
     if last and segmented:
         extra += MSG_CRC_DIGITS
@@ -317,11 +318,12 @@ def _check_addr(name: str, v: int, hi: int) -> int:
     return v
 
 
-def _split(ids: list[int], level: int, auth: bool, segmented: bool = False) -> list[list[int]]:
-    if not segmented and len(ids) <= max_payload(level, auth=auth):
+def _split(ids: list[int], level: int, auth: bool, segmented: bool = False,
+           max_tokens: int = MAX_SEGMENT_TOKENS) -> list[list[int]]:
+    if not segmented and len(ids) <= max_payload(level, auth=auth, max_tokens=max_tokens):
         return [ids]
-    full = max_payload(level, segmented=True, last=False)
-    last = max_payload(level, segmented=True, last=True, auth=auth)
+    full = max_payload(level, segmented=True, last=False, max_tokens=max_tokens)
+    last = max_payload(level, segmented=True, last=True, auth=auth, max_tokens=max_tokens)
     chunks = []
     rest = ids
     while len(rest) > last:       # every chunk but the last full; the last <= `last`
@@ -333,11 +335,12 @@ def _split(ids: list[int], level: int, auth: bool, segmented: bool = False) -> l
 
 def frame_message(ids: Sequence[int], seq: int = 0, *, sender: int = 0, dest: int = BROADCAST,
                   level: int = DEFAULT_LEVEL, tag_fn: TagFn | None = None,
-                  max_tries: int = 256) -> Framed:
+                  max_tries: int = 256, max_tokens: int = MAX_SEGMENT_TOKENS) -> Framed:
     """Frame a message. ``seq`` is the sender's next free counter value; the
     frame uses the first value >= seq whose parity is speakable (salting) and
     reports it. ``tag_fn(sender, dest, seq16, ids) -> 36-bit tag`` turns on
-    authentication (:func:`edge_runtime.auth.Key.tag`).
+    authentication (:func:`edge_runtime.auth.Key.tag`). ``max_tokens``: the
+    longest segment, SOS..EOS (:attr:`edge_runtime.profiles.Profile.max_segment_tokens`).
 
     Raises FrameError for an empty message, ids outside the payload alphabet
     (4, 6..127), addresses out of range, a bad level, or too many segments.
@@ -351,10 +354,16 @@ def frame_message(ids: Sequence[int], seq: int = 0, *, sender: int = 0, dest: in
     sender = _check_addr("sender id", sender, N_DIGITS - 1)
     dest = _check_addr("destination", dest, BROADCAST)
     correction_symbols(level, 1)  # validates the level
+    if not min(DATA_LENGTH[level]) + 2 <= int(max_tokens) <= MAX_SEGMENT_TOKENS:
+        raise FrameError(f"max_tokens must be {min(DATA_LENGTH[level]) + 2}..{MAX_SEGMENT_TOKENS}, got {max_tokens}")
     auth = tag_fn is not None
-    chunks = _split(ids, level, auth)
-    limit = (MAX_SEGMENTS - 1) * max_payload(level, segmented=True, last=False) + \
-        max_payload(level, segmented=True, last=True, auth=auth)
+    if len(ids) > max_payload(level, auth=auth, max_tokens=max_tokens) and \
+            max_payload(level, segmented=True, last=True, auth=auth, max_tokens=max_tokens) < 1:
+        raise FrameError(f"--fec {level} leaves no payload in a segment of {max_tokens} tokens"
+                         f"{' with authentication' if auth else ''}; use a lower level or a faster profile")
+    chunks = _split(ids, level, auth, max_tokens=max_tokens)
+    limit = (MAX_SEGMENTS - 1) * max_payload(level, segmented=True, last=False, max_tokens=max_tokens) + \
+        max_payload(level, segmented=True, last=True, auth=auth, max_tokens=max_tokens)
     if len(ids) > limit:
         raise FrameError(f"message too long: {len(ids)} tokens (at most {limit} at --fec {level})")
     seq = int(seq)
@@ -367,7 +376,9 @@ def frame_message(ids: Sequence[int], seq: int = 0, *, sender: int = 0, dest: in
             segs = _frame_all(chunks, ids, q, sender, dest, level, tag_fn)
             if segs is not None:
                 return Framed(segs, q)
-        chunks = _split(ids, level, auth, segmented=True)
+        if max_payload(level, segmented=True, last=True, auth=auth, max_tokens=max_tokens) < 1:
+            raise FrameError("could not salt the frame (no speakable parity)")
+        chunks = _split(ids, level, auth, segmented=True, max_tokens=max_tokens)
     segs = _frame_all(chunks, ids, seq, sender, dest, level, tag_fn, segmented=True)
     if segs is None:   # p ~ 0.67^64 per segment at --fec 3
         raise FrameError("could not salt the frame (no speakable parity)")

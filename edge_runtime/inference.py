@@ -195,23 +195,29 @@ class ModelBundle:
         return self._threads
 
     # ------------------------------------------------------------------ inference
-    def tts(self, ids: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
-        """Token ids -> (mel (T, n_mels) float32, durations (L,) int64 frames per token)."""
+    def tts(self, ids: Sequence[int], length_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """Token ids -> (mel (T, n_mels) float32, durations (L,) int64 frames per token).
+        ``length_scale`` scales the durations (a profile's, edge_runtime.profiles)."""
         tokens = np.asarray(ids, dtype=np.int64)
         if tokens.ndim != 1 or tokens.size == 0:
             raise ValueError(f"ids must be a non-empty 1-D sequence, got shape {tokens.shape}")
         if tokens.min() < 0 or tokens.max() >= VOCAB_SIZE:
             raise ValueError(f"token id out of range 0..{VOCAB_SIZE - 1}")
-        mel, dur = self._need("tts").run(None, {"tokens": tokens[None]})
+        scale = float(length_scale)
+        if not 0.1 <= scale <= 4.0:
+            raise ValueError(f"length_scale must be 0.1..4, got {length_scale}")
+        mel, dur = self._need("tts").run(None, {"tokens": tokens[None],
+                                                "length_scale": np.asarray([scale], np.float32)})
         return np.ascontiguousarray(mel[0], dtype=np.float32), dur[0]
 
-    def tts_mel(self, ids: Sequence[int]) -> np.ndarray:
+    def tts_mel(self, ids: Sequence[int], length_scale: float = 1.0) -> np.ndarray:
         """Token ids -> log-mel (T, n_mels) float32, T = sum of the predicted durations."""
-        return self.tts(ids)[0]
+        return self.tts(ids, length_scale)[0]
 
     def asr_logits(self, mel: np.ndarray) -> np.ndarray:
         """Log-mel (T, n_mels) (or (1, T, n_mels)) -> CTC log-probabilities
-        (T', vocab) float32, T' = (T - 1) // 4 + 1."""
+        (T', vocab) float32, T' = (T - 1) // stride + 1 (the manifest's
+        graphs.*.asr.out_frames)."""
         x = np.asarray(mel, dtype=np.float32)
         if x.ndim == 3 and x.shape[0] == 1:
             x = x[0]

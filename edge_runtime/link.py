@@ -48,7 +48,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from . import framing
+from . import framing, profiles
 from .config import AUDIO, FRAME
 from .preamble import ChirpSensor, message_offset
 
@@ -59,12 +59,15 @@ __all__ = ["LinkTiming", "CarrierSense", "Outgoing", "Transmission", "LinkCore",
 
 SR = AUDIO.sample_rate
 HOP = AUDIO.hop
+ACK_PROFILE = profiles.get("normal")
 
 
-def frame_air_s(n_tokens: int) -> float:
-    """Seconds on the air of one segment of ``n_tokens`` (SOS..EOS): lead,
-    chirp, guard, tokens, tail."""
-    return (message_offset() + n_tokens * AUDIO.chip_samples) / SR + FRAME.tail_s
+def frame_air_s(n_tokens: int, profile: profiles.Profile | None = None) -> float:
+    """Seconds on the air of one segment of ``n_tokens`` (SOS..EOS) spoken
+    at ``profile`` (default: normal): lead, chirp, guard, tokens, tail."""
+    prof = profiles.get(profile)
+    chip = prof.frames_per_token * HOP
+    return (message_offset(prof.frame) + n_tokens * chip) / SR + prof.tail_s
 
 
 @dataclass(frozen=True)
@@ -222,7 +225,9 @@ class LinkCore:
     is this robot; ``rx``: a :class:`edge_runtime.receiver.Receiver` with the
     same ``my_id``. ``ack``: acknowledge messages addressed to us.
     ``ack_fec``: FEC level of ACK frames (default 2: at -7 dB mixed noise an ACK
-    gets through 50% of the time at level 1, 67% at 2, 77% at 3).
+    gets through 50% of the time at level 1, 67% at 2, 77% at 3). ACKs are
+    spoken at the normal profile whatever ``tx.profile`` is, so that a sender
+    knows how long an ACK takes without knowing the receiver's profile.
     """
 
     def __init__(self, tx: Any, rx: Any, *, ack: bool = True, retries: int = 3,
@@ -247,11 +252,13 @@ class LinkCore:
         ack_tokens = len(framing.frame_message(framing.ack_payload(0, auth), 0, sender=0, dest=0,
                                                level=self.ack_fec,
                                                tag_fn=(lambda *a: 0) if auth else None).segments[0])
-        self.ack_air_s = frame_air_s(ack_tokens)
+        self.ack_air_s = frame_air_s(ack_tokens, ACK_PROFILE)
         # receiver decode after the end of a frame: quiet detection + decode
         decode_s = 0.5
         self.ack_timeout_s = decode_s + timing.sifs_s + self.ack_air_s + decode_s + timing.ack_margin_s
-        self._max_frame_s = frame_air_s(framing.MAX_SEGMENT_TOKENS) - FRAME.lead_s
+        # the longest frame anyone may be sending, whatever their profile
+        self._max_frame_s = max(frame_air_s(p.max_segment_tokens, p)
+                                for p in profiles.PROFILES.values()) - FRAME.lead_s
         self.queue: deque[Outgoing] = deque()
         self.heard: list[Any] = []
         self.acks: deque[_AckJob] = deque()
@@ -431,11 +438,12 @@ class LinkCore:
         wav = self._ack_audio.get(key)
         if wav is None:
             fec, self.tx.fec = self.tx.fec, self.ack_fec
+            prof, self.tx.profile = getattr(self.tx, "profile", ACK_PROFILE), ACK_PROFILE
             try:
                 wav = self.tx.synthesize_ids(framing.ack_payload(job.seq, job.authenticated),
                                              to=job.to, seq=0)
             finally:
-                self.tx.fec = fec
+                self.tx.fec, self.tx.profile = fec, prof
             if len(self._ack_audio) > 32:
                 self._ack_audio.clear()
             self._ack_audio[key] = wav
@@ -589,7 +597,8 @@ class Link:
     CHUNK_S = 0.02
 
     def __init__(self, id: int, mic: str | int | None = None, speaker: str | int | None = None, *,
-                 models: str | None = None, key: Any = None, fec: int = framing.DEFAULT_LEVEL,
+                 models: str | None = None, key: Any = None, fec: int | None = None,
+                 profile: str | None = None,
                  ack: bool = True, retries: int = 3, accept_from: Sequence[int] | None = None,
                  timing: LinkTiming = LinkTiming(), bundle: Any = None, seq_store: Any = None,
                  replay_state: str | None = None, volume: float = 1.0,
@@ -604,7 +613,8 @@ class Link:
             bundle = ModelBundle.load(models)
         mic_idx = audio_io.find_device(mic, kind="input") if mic is not None else None
         spk_idx = audio_io.find_device(speaker, kind="output") if speaker is not None else None
-        tx = Transmitter(bundle=bundle, sender=id, fec=fec, key=key, seq_store=seq_store)
+        tx = Transmitter(bundle=bundle, sender=id, fec=fec, key=key, seq_store=seq_store,
+                         profile=profile)
         rx = Receiver(bundle=bundle, my_id=id, accept_from=accept_from, key=key,
                       replay_state=replay_state)
         self.core = LinkCore(tx, rx, ack=ack, retries=retries, timing=timing)

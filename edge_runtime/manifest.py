@@ -21,17 +21,24 @@ from .vocab import TOKENS, VOCAB_SIZE
 
 MANIFEST = "artoo.json"
 FORMAT = "artoo-models"
-SUPPORTED_FORMAT_VERSION = 1
+# 2: the TTS graph takes the speaking-rate profile's length_scale
+# (edge_runtime.profiles) and the ASR's time stride is the checkpoint's.
+SUPPORTED_FORMAT_VERSION = 2
+MIN_FORMAT_VERSION = 2
 
 # (dtype, shape) of every graph input and output; symbolic dims are strings.
 GRAPH_IO: dict[str, dict[str, Any]] = {
-    "tts": {"inputs": {"tokens": ["int64", [1, "L"]]},
+    "tts": {"inputs": {"tokens": ["int64", [1, "L"]], "length_scale": ["float32", [1]]},
             "outputs": {"mel": ["float32", [1, "T", AUDIO.n_mels]],
                         "durations": ["int64", [1, "L"]]}},
     "asr": {"inputs": {"mel": ["float32", [1, "T", AUDIO.n_mels]]},
-            "outputs": {"logits": ["float32", [1, "T_out", VOCAB_SIZE]]},
-            "out_frames": "(T - 1) // 4 + 1"},
+            "outputs": {"logits": ["float32", [1, "T_out", VOCAB_SIZE]]}},
 }
+
+
+def asr_out_frames(time_stride: int) -> str:
+    """T_out of the ASR graph as a formula of its input frames T."""
+    return f"(T - 1) // {int(time_stride)} + 1"
 
 GRAPH_KEYS: dict[str, tuple[str, ...]] = {
     "audio": ("sample_rate", "n_fft", "hop", "n_mels", "f_min", "f_max", "target_rms"),
@@ -69,9 +76,9 @@ def read(path: str | Path) -> dict[str, Any]:
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise ModelError(f"{path}: not an Artoo model manifest (format {FORMAT!r} expected)")
     version = manifest.get("format_version")
-    if not isinstance(version, int) or version > SUPPORTED_FORMAT_VERSION or version < 1:
+    if not isinstance(version, int) or not MIN_FORMAT_VERSION <= version <= SUPPORTED_FORMAT_VERSION:
         raise ModelError(f"{path}: manifest format_version {version!r}; this runtime reads "
-                            f"up to {SUPPORTED_FORMAT_VERSION}")
+                            f"{MIN_FORMAT_VERSION}..{SUPPORTED_FORMAT_VERSION} (re-export with artoo-export)")
     if manifest.get("vocabulary") != TOKENS:
         raise ModelError(f"{path}: the manifest's vocabulary differs from edge_runtime.vocab "
                             f"({VOCAB_SIZE} tokens)")

@@ -14,7 +14,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from . import framing, vocab
+from . import framing, profiles, vocab
 from .config import AUDIO
 from .griffinlim import vocode
 from .preamble import assemble
@@ -41,8 +41,12 @@ class Transmitter:
     omitted the ONNX models are loaded from ``models_dir`` (or $ARTOO_MODELS,
     see :func:`edge_runtime.inference.resolve_models_dir`).
 
+    ``profile``: the speaking rate, ``"fast"``, ``"normal"`` (default) or
+    ``"robust"`` (:mod:`edge_runtime.profiles`); any receiver decodes all three.
+
     Link layer (:mod:`edge_runtime.framing`): ``sender`` is this robot's id
-    (0..63), ``fec`` the FEC level (1 light, 2 default, 3 strong), ``key`` an
+    (0..63), ``fec`` the FEC level (1 light, 2 default, 3 strong; default:
+    the profile's), ``key`` an
     optional :class:`edge_runtime.auth.Key` that signs every message, and
     ``seq_store`` where the per-sender sequence number lives (default: the
     state file of :mod:`edge_runtime.seqstate`, shared by every process).
@@ -50,11 +54,14 @@ class Transmitter:
 
     def __init__(self, models_dir: str | None = None, bundle: Any = None,
                  gl_iters: int = AUDIO.gl_iters, threads: int = 1, *, sender: int = 0,
-                 fec: int = framing.DEFAULT_LEVEL, key: Any = None,
-                 seq_store: SeqStore | None = None) -> None:
+                 fec: int | None = None, key: Any = None,
+                 seq_store: SeqStore | None = None,
+                 profile: str | profiles.Profile | None = None) -> None:
         if not 0 <= int(sender) < framing.N_DIGITS:
             raise framing.FrameError(f"sender id must be 0..63, got {sender}")
-        framing.correction_symbols(int(fec), 1)   # validates the level early
+        self.profile = profiles.get(profile)
+        fec = self.profile.fec if fec is None else int(fec)
+        framing.correction_symbols(fec, 1)   # validates the level early
         if bundle is None:
             from .inference import ModelBundle  # lazy: onnxruntime import is slow on a Pi
 
@@ -71,14 +78,15 @@ class Transmitter:
     # -- building blocks ----------------------------------------------------
     def token_audio(self, seg_tokens: Sequence[int]) -> np.ndarray:
         """TTS + Griffin-Lim for one framed segment, peak-normalised to 0.9."""
-        mel = np.asarray(self.bundle.tts_mel([int(t) for t in seg_tokens]), np.float32)
+        mel = np.asarray(self.bundle.tts_mel([int(t) for t in seg_tokens],
+                                             length_scale=self.profile.length_scale), np.float32)
         if mel.ndim != 2 or mel.shape[1] != AUDIO.n_mels:
             raise ValueError(f"TTS returned a mel of shape {mel.shape}, expected (T, {AUDIO.n_mels})")
         return _peak_normalize(vocode(mel, n_iter=self.gl_iters))
 
     def segment_audio(self, seg_tokens: Sequence[int]) -> np.ndarray:
         """One segment's complete transmission: lead, chirp, guard, tokens, tail."""
-        return assemble(self.token_audio(seg_tokens))
+        return assemble(self.token_audio(seg_tokens), self.profile.frame)
 
     # -- whole messages -----------------------------------------------------
     def segments(self, ids: Sequence[int], to: int | None = None,
@@ -95,7 +103,7 @@ class Transmitter:
 
         def frame(q: int):
             f = framing.frame_message(ids, q, sender=self.sender, dest=dest, level=self.fec,
-                                      tag_fn=tag_fn)
+                                      tag_fn=tag_fn, max_tokens=self.profile.max_segment_tokens)
             return f.seq, f
 
         if seq is not None:

@@ -41,10 +41,10 @@ class TorchBundle:
         return cls(TTS(), ASR(), "untrained")
 
     @torch.no_grad()
-    def tts_mel(self, ids: Sequence[int]) -> np.ndarray:
+    def tts_mel(self, ids: Sequence[int], length_scale: float = 1.0) -> np.ndarray:
         if self.tts is None:
             raise RuntimeError(f"{self.name} has no TTS")
-        m, _, _ = self.tts(torch.tensor([list(ids)], dtype=torch.long))
+        m, _, _ = self.tts(torch.tensor([list(ids)], dtype=torch.long), length_scale=float(length_scale))
         return m[0].numpy()
 
     @torch.no_grad()
@@ -60,7 +60,9 @@ class PSTransmitBundle:
     def __init__(self, asr_bundle):
         self.asr_bundle = asr_bundle
 
-    def tts_mel(self, ids: Sequence[int]) -> np.ndarray:
+    def tts_mel(self, ids: Sequence[int], length_scale: float = 1.0) -> np.ndarray:
+        if length_scale != 1.0:
+            raise ValueError("the procedural synthesizer speaks one chip length (length_scale 1)")
         return mel_mod.logmel(mel_mod.normalize_rms(synth.synthesize(ids)))[: len(ids) * 6]
 
     def asr_logits(self, m: np.ndarray) -> np.ndarray:

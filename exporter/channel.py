@@ -166,6 +166,43 @@ def room_rir(rt60: float, drr_db: float = 0.0, rng: np.random.Generator | None =
     return tail.astype(np.float32)
 
 
+def shoebox_rir(rt60: float, distance_m: float, rng: np.random.Generator | None = None,
+                max_order: int = 60) -> np.ndarray:
+    """Image-source room impulse response (pyroomacoustics): a random shoebox
+    (3-8 x 3-6 x 2.4-3.2 m), walls absorbing for ``rt60`` by Sabine, speaker
+    and microphone ``distance_m`` apart at robot heights (0.3-1.2 m), at
+    least 0.5 m from every wall. Normalised to a unit direct path. The image
+    order is Sabine's for ``rt60`` (capped at ``max_order``), so the tail
+    decays at rt60 (0.5 s per response at RT60 0.8 s)."""
+    import pyroomacoustics as pra   # exporter-only dependency
+
+    rng = rng or np.random.default_rng(0)
+    need = distance_m + 1.2
+    dim = np.array([rng.uniform(max(3.0, need), max(8.0, need + 1)), rng.uniform(3.0, 6.0), rng.uniform(2.4, 3.2)])
+    e_abs, order = pra.inverse_sabine(rt60, dim)
+    room = pra.ShoeBox(dim, fs=SR, materials=pra.Material(e_abs), max_order=min(order, max_order))
+    for _ in range(100):
+        src = np.array([rng.uniform(0.5, dim[0] - 0.5), rng.uniform(0.5, dim[1] - 0.5), rng.uniform(0.3, 1.2)])
+        ang = rng.uniform(0, 2 * np.pi)
+        mic = src + np.array([distance_m * np.cos(ang), distance_m * np.sin(ang), rng.uniform(-0.2, 0.2)])
+        if np.all(mic[:2] > 0.5) and np.all(mic[:2] < dim[:2] - 0.5) and 0.2 < mic[2] < dim[2] - 0.2:
+            break
+    else:
+        raise ValueError(f"no placement {distance_m} m apart in a room of {dim.round(1)} m")
+    room.add_source(src)
+    room.add_microphone(mic)
+    room.compute_rir()
+    h = np.asarray(room.rir[0][0], np.float64)
+    peak = int(np.argmax(np.abs(h)))
+    h = h[max(0, peak - 16):]                    # keep the propagation delay out of the window cut
+    return (h / (np.max(np.abs(h)) + 1e-12)).astype(np.float32)
+
+
+def small_speaker(x: np.ndarray, lo: float = 250.0, hi: float = 6000.0) -> np.ndarray:
+    """A robot's small loudspeaker: no bass below ``lo``, rolled off above ``hi``."""
+    return _bandpass(x, lo, hi).astype(np.float32)
+
+
 def echo_rir(decay: float = 0.4, delay_s: float = 0.02, n_echoes: int = 12) -> np.ndarray:
     """Echo-train reading of the paper's 'exponential decay (tau=0.4, 20 ms
     delay)': reflections every delay_s, each decay times the previous one

@@ -72,6 +72,8 @@ from edge_runtime.config import AUDIO, FRAME  # noqa: E402
 from edge_runtime.mel import logmel, normalize_rms  # noqa: E402
 from edge_runtime.synth import synthesize  # noqa: E402
 
+from edge_runtime.profiles import PROFILES  # noqa: E402
+
 from .models import ASR, TTS, ASRConfig, TTSConfig  # noqa: E402
 
 log = logging.getLogger("artoo.export")
@@ -203,16 +205,18 @@ def place_checkpoint(src: Path, ck: dict, out: Path) -> Path:
 
 # ----------------------------------------------------------------------------- ONNX export
 class TTSGraph(nn.Module):
-    """tokens (1, L) -> mel (1, T, n_mels), durations (1, L): TTS.forward with
-    the model's own durations, which the graph also returns."""
+    """tokens (1, L), length_scale (1,) -> mel (1, T, n_mels), durations (1, L):
+    TTS.forward with the model's own durations times the speaking-rate
+    profile's length_scale (edge_runtime.profiles), which the graph also returns."""
 
     def __init__(self, tts: TTS):
         super().__init__()
         self.tts = tts
 
-    def forward(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mel, _, log_dur = self.tts(tokens)
-        return mel, self.tts.predict_durations(log_dur, tokens == vocab.PAD)
+    def forward(self, tokens: torch.Tensor, length_scale: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h, pad = self.tts.encode(tokens)
+        durations = self.tts.predict_durations(self.tts.duration(h), pad, length_scale)
+        return self.tts.decode(h, durations)[0], durations
 
 
 @contextlib.contextmanager
@@ -331,9 +335,11 @@ def _export(module: nn.Module, example: tuple, path: Path, input_names: list[str
 
 
 def export_tts(tts: TTS, path: Path) -> Path:
-    ex = (torch.tensor([random_tokens(12, np.random.default_rng(0))]),)
+    ex = (torch.tensor([random_tokens(12, np.random.default_rng(0))]), torch.tensor([1.0]))
     L = torch.export.Dim("L", min=1, max=4096)
-    return _export(TTSGraph(tts.eval()), ex, path, ["tokens"], ["mel", "durations"], {"tokens": {1: L}}, {"mel": {1: "T"}})
+    ins, outs = manifest_format.io_names("tts")
+    return _export(TTSGraph(tts.eval()), ex, path, ins, outs, {"tokens": {1: L}, "length_scale": None},
+                   {"mel": {1: "T"}})
 
 
 def export_asr(asr: ASR, path: Path) -> Path:
@@ -377,8 +383,13 @@ def session(path: str | os.PathLike, threads: int = 1) -> ort.InferenceSession:
     return ort.InferenceSession(str(path), session_options(threads), providers=["CPUExecutionProvider"])
 
 
-def run_tts(sess: ort.InferenceSession, ids: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
-    mel, dur = sess.run(None, {"tokens": np.asarray([ids], dtype=np.int64)})
+def tts_feed(ids: Sequence[int], length_scale: float = 1.0) -> dict[str, np.ndarray]:
+    return {"tokens": np.asarray([ids], dtype=np.int64),
+            "length_scale": np.asarray([length_scale], dtype=np.float32)}
+
+
+def run_tts(sess: ort.InferenceSession, ids: Sequence[int], length_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    mel, dur = sess.run(None, tts_feed(ids, length_scale))
     return mel[0], dur[0]
 
 
@@ -391,6 +402,10 @@ def greedy(logits: np.ndarray) -> list[int]:
 
 
 # ----------------------------------------------------------------------------- verification
+# every profile's length_scale is checked (edge_runtime.profiles)
+VERIFY_SCALES = tuple(sorted({p.length_scale for p in PROFILES.values()}))
+
+
 def verify_fp32(tts: TTS, asr: ASR, tts_path: Path, asr_path: Path, n: int = 6, seed: int = 1234,
                 tol: float = TOLERANCE) -> dict[str, Any]:
     """fp32 ONNX vs torch on n random inputs per graph (token lengths 3..48
@@ -404,16 +419,17 @@ def verify_fp32(tts: TTS, asr: ASR, tts_path: Path, asr_path: Path, n: int = 6, 
     s_tts, s_asr = session(tts_path), session(asr_path)
     tts_err, asr_err, ties = 0.0, 0.0, 0
     with torch.no_grad():
-        for L in lens:
+        for k, L in enumerate(lens):
             ids = random_tokens(L, rng)
-            mel, dur = run_tts(s_tts, ids)
+            scale = VERIFY_SCALES[k % len(VERIFY_SCALES)]
+            mel, dur = run_tts(s_tts, ids, scale)
             t = torch.tensor([ids])
-            ref_mel, _, log_dur = tts(t)
-            ref_dur = tts.predict_durations(log_dur, t == vocab.PAD)[0].numpy()
+            ref_mel, _, log_dur = tts(t, length_scale=scale)
+            ref_dur = tts.predict_durations(log_dur, t == vocab.PAD, scale)[0].numpy()
             if not np.array_equal(dur, ref_dur):
                 exact = torch.expm1(log_dur[0]).numpy()
                 bad = dur != ref_dur
-                if np.any(np.abs(dur[bad] - ref_dur[bad]) > 1) or np.any(np.abs(np.abs(exact[bad] - np.floor(exact[bad])) - 0.5) > 1e-3):
+                if scale != 1.0 or np.any(np.abs(dur[bad] - ref_dur[bad]) > 1) or np.any(np.abs(np.abs(exact[bad] - np.floor(exact[bad])) - 0.5) > 1e-3):
                     raise ExportError(f"{tts_path.name}: durations differ from torch for L={L}: {dur.tolist()} vs {ref_dur.tolist()}")
                 ties += 1
                 ref_mel, _, _ = tts(t, durations=torch.from_numpy(dur)[None])
@@ -454,7 +470,7 @@ def calibration_feeds(n: int = 48, seed: int = 4242, tts_path: Path | None = Non
     TTS; their PS mels (plus, with tts_path, the fp32 TTS's own mels, which is
     what the receiver hears after training) for the ASR."""
     msgs = random_messages(n, seed)
-    tts_feeds = [{"tokens": np.asarray([m], dtype=np.int64)} for m in msgs]
+    tts_feeds = [tts_feed(m) for m in msgs]
     asr_feeds = [{"mel": ps_mel(m)[None]} for m in msgs]
     if tts_path is not None:
         s = session(tts_path)
@@ -686,6 +702,7 @@ def export(checkpoint: Path, out: Path, quantize_mode: str = "int8", method: str
         manifest["tokens"] = {"file": TOKENS_FILE, "sha256": sha256_file(out / TOKENS_FILE)}
         manifest["verification"] = {"fp32_vs_torch": ver, "tolerance": TOLERANCE}
         entries = {role: graph_entry(variant, role, method) for role in ("tts", "asr")}
+        entries["asr"]["out_frames"] = manifest_format.asr_out_frames(manifest["models"]["asr"]["time_stride"])
         meta = {**manifest, "graphs": {variant: entries}}
         graphs: dict[str, dict[str, dict]] = _previous_variants(out, ckpt_sha, variant)
         graphs[variant] = {}

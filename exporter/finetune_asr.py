@@ -22,17 +22,20 @@ from __future__ import annotations
 
 import argparse
 import copy
+from dataclasses import asdict
 import json
 import logging
 import math
 import sys
 import time
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import torch
 
 from edge_runtime import vocab
+from edge_runtime.config import AUDIO, FRAME
 from edge_runtime.griffinlim import vocode
 
 from . import channel as ch
@@ -45,17 +48,32 @@ from .losses import ctc
 log = logging.getLogger("artoo.finetune")
 
 VAL_CHANNELS = ("train", "harsh", "rt60_1.2s", "random_ids")
+# Validation sets spoken at another rate than the shipped chip (--fpt): name ->
+# (frames per token, channel kind).
+RATE_CHANNELS = {"fast": (3, "train"), "slow": (9, "harsh")}
 
 
-def token_audio_cache(tts: TTS, payloads: list[list[int]], seed: int, progress: bool = True) -> list[tuple[list[int], np.ndarray]]:
-    """(framed tokens, transmitter audio) for each payload, deployment path."""
+def fitting_fpt(n_tokens: int, fpt: int) -> int:
+    """The largest frames-per-token <= fpt at which n_tokens fit the model window."""
+    return max(1, min(int(fpt), FRAME.max_tts_frames // max(1, n_tokens)))
+
+
+def token_audio_cache(tts: TTS, payloads: list[list[int]], seed: int, progress: bool = True,
+                      fpts: Sequence[int] = (AUDIO.frames_per_token,)) -> list[tuple[list[int], np.ndarray]]:
+    """(framed tokens, transmitter audio) for each payload, deployment path.
+    Each item is spoken at one of ``fpts`` frames per token (drawn uniformly;
+    the speaking-rate profiles' range), lowered where it would overflow the window."""
     rng = np.random.default_rng([seed, 77])
     out = []
     t0 = time.time()
     with torch.no_grad():
         for i, p in enumerate(payloads):
             seq = framed(p, rng)
-            mel = tts(torch.tensor([seq], dtype=torch.long))[0][0].numpy()
+            fpt = fitting_fpt(len(seq), int(fpts[int(rng.integers(len(fpts)))]))
+            # the deployment path: the predictor's durations times the
+            # profile's length_scale (TTS.predict_durations), not teacher ones
+            scale = fpt / AUDIO.frames_per_token
+            mel = tts(torch.tensor([seq], dtype=torch.long), length_scale=scale)[0][0].numpy()
             out.append((seq, ch.peak_normalize(vocode(mel))))
             if progress and (i + 1) % 200 == 0:
                 print(f"\r[cache] {i + 1}/{len(payloads)} ({time.time() - t0:.0f}s)", end="", file=sys.stderr, flush=True)
@@ -104,14 +122,20 @@ class Batches(torch.utils.data.IterableDataset):
             yield mel, mel_len, tok, tok_len
 
 
-def validation_set(cache: list, random_cache: list, seed: int = 11) -> dict[str, list[tuple[list[int], np.ndarray]]]:
+def validation_set(cache: list, random_cache: list, seed: int = 11,
+                   rate_caches: dict | None = None) -> dict[str, list[tuple[list[int], np.ndarray]]]:
     """Fixed channel draws: the same mels every validation. "random_ids" is the
-    co-training channel on uniformly random payloads."""
+    co-training channel on uniformly random payloads; ``rate_caches`` adds the
+    RATE_CHANNELS sets (name -> cache spoken at that rate)."""
     out = {}
     for kind in VAL_CHANNELS:
         rng = np.random.default_rng([seed, len(kind)])
         items = random_cache if kind == "random_ids" else cache
         out[kind] = [(seq, receive_window(wav, draw_channel(rng, kind), rng)) for seq, wav in items]
+    for name, items in (rate_caches or {}).items():
+        rng = np.random.default_rng([seed, len(name), 5])
+        kind = RATE_CHANNELS[name][1]
+        out[name] = [(seq, receive_window(wav, draw_channel(rng, kind), rng)) for seq, wav in items]
     return out
 
 
@@ -126,7 +150,7 @@ def validate(asr: ASR, vset: dict) -> dict[str, float]:
                 hyps.append(vocab.ctc_greedy(lp.argmax(-1).tolist()))
             res[kind] = round(100 * corpus_cer([s for s, _ in items], hyps), 3)
     asr.train()
-    res["mean"] = round(float(np.mean([res[k] for k in VAL_CHANNELS])), 3)
+    res["mean"] = round(float(np.mean([res[k] for k in vset])), 3)
     return res
 
 
@@ -142,6 +166,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cache", type=int, default=2000, help="training messages whose audio is cached")
     p.add_argument("--random-frac", type=float, default=0.4,
                    help="fraction of the cached messages that are uniformly random payloads (random_payloads)")
+    p.add_argument("--time-stride", type=int, choices=(2, 4), default=None,
+                   help="mel frames per CTC frame of the adapted ASR (default: the checkpoint's); "
+                        "2 warm-starts from a stride-4 checkpoint")
+    p.add_argument("--fpt", default=str(AUDIO.frames_per_token),
+                   help="comma-separated frames per token the training audio is spoken at "
+                        "(speaking-rate profiles), e.g. 3,4,5,6,7,8,9; with more than one, the "
+                        "fast/slow validation sets are added")
     p.add_argument("--val-size", type=int, default=64)
     p.add_argument("--val-every", type=int, default=250)
     p.add_argument("--ckpt-every", type=int, default=100)
@@ -166,16 +197,31 @@ def main(argv: list[str] | None = None) -> int:
     tts = TTS(TTSConfig(**base["tts_cfg"]))
     tts.load_state_dict(base["tts"])
     tts.eval()
-    asr = ASR(ASRConfig(**base["asr_cfg"]))
-    asr.load_state_dict(base["asr"])
+    asr_cfg = dict(base["asr_cfg"])
+    if a.time_stride is not None:
+        asr_cfg["time_stride"] = a.time_stride
+    resume_st = None
+    if a.resume and (a.out / "last.pt").is_file():   # the run's own receiver shape wins
+        resume_st = torch.load(a.out / "last.pt", map_location="cpu", weights_only=False)
+        asr_cfg = dict(resume_st.get("asr_cfg", asr_cfg))
+    asr = ASR(ASRConfig(**asr_cfg))
+    asr.load_state_dict(base["asr"])   # the stride changes no weight shape
+    try:
+        fpts = [int(v) for v in a.fpt.split(",") if v.strip()]
+    except ValueError:
+        print(f"artoo-finetune-asr: --fpt: expected integers such as 3,6,9, got {a.fpt!r}", file=sys.stderr)
+        return 2
+    if not fpts or min(fpts) < 1:
+        print(f"artoo-finetune-asr: --fpt: expected positive integers, got {a.fpt!r}", file=sys.stderr)
+        return 2
     opt = torch.optim.AdamW(asr.parameters(), lr=a.lr, weight_decay=1e-2)
     warm = 100
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: min(1.0, (s + 1) / warm) * 0.5 * (1 + math.cos(math.pi * min(1.0, s / max(1, a.steps)))))
     step, best = 0, float("inf")
     last = a.out / "last.pt"
-    if a.resume and last.is_file():
-        st = torch.load(last, map_location="cpu", weights_only=False)
+    if resume_st is not None:
+        st = resume_st
         asr.load_state_dict(st["asr"])
         opt.load_state_dict(st["finetune"]["opt"])
         sched.load_state_dict(st["finetune"]["sched"])
@@ -185,9 +231,14 @@ def main(argv: list[str] | None = None) -> int:
     corpus = build_corpus()
     n_random = int(round(a.cache * a.random_frac))
     payloads = corpus["train"][: a.cache - n_random] + random_payloads(n_random, a.seed)
-    cache = token_audio_cache(tts, payloads, a.seed, not a.quiet)
+    cache = token_audio_cache(tts, payloads, a.seed, not a.quiet, fpts)
+    rates = {}
+    if len(fpts) > 1:
+        rates = {name: token_audio_cache(tts, corpus["val"][: a.val_size], a.seed + 3 + k, False, (f,))
+                 for k, (name, (f, _)) in enumerate(RATE_CHANNELS.items())}
     vset = validation_set(token_audio_cache(tts, corpus["val"][: a.val_size], a.seed + 1, False),
-                          token_audio_cache(tts, random_payloads(a.val_size, a.seed + 1000), a.seed + 2, False))
+                          token_audio_cache(tts, random_payloads(a.val_size, a.seed + 1000), a.seed + 2, False),
+                          rate_caches=rates)
     data = Batches(cache, a.batch_size, a.seed + step, a.p_harsh)
     it = iter(torch.utils.data.DataLoader(data, batch_size=None, num_workers=a.workers,
                                           persistent_workers=a.workers > 0) if a.workers else data)
@@ -196,6 +247,7 @@ def main(argv: list[str] | None = None) -> int:
     def checkpoint(path: Path, val: dict | None, resumable: bool) -> None:
         st = copy.copy(base)
         st["asr"] = asr.state_dict()
+        st["asr_cfg"] = asdict(asr.cfg)
         st["finetune"] = dict(step=step, best=best, of=str(a.checkpoint), base_step=base.get("step"),
                               args={k: str(v) for k, v in vars(a).items()}, val=val)
         if isinstance(base.get("finetune"), dict):   # a fine-tune of a fine-tune: keep the chain

@@ -13,7 +13,7 @@ from .models import ASR
 def ctc(asr: torch.nn.Module, mel: torch.Tensor, mel_len: torch.Tensor, tokens: torch.Tensor, tok_len: torch.Tensor) -> torch.Tensor:
     logits = asr(mel, mel_len)
     lp = F.log_softmax(logits, dim=-1).transpose(0, 1)
-    out_len = ASR.out_lengths(mel_len).clamp(max=lp.shape[0])
+    out_len = asr.out_lengths(mel_len).clamp(max=lp.shape[0])
     tgt = torch.cat([tokens[i, : tok_len[i]] for i in range(len(tok_len))])
     return F.ctc_loss(lp, tgt, out_len, tok_len, blank=vocab.BLANK, zero_infinity=True)
 

@@ -43,6 +43,10 @@ class ASRConfig:
     blocks: int = 4
     kernel: int = 15
     dropout: float = 0.1
+    # Mel frames per CTC frame: 4 (40 ms, the paper's) or 2 (20 ms). A token
+    # needs at least one CTC frame, a doubled token two plus a blank, so the
+    # shortest chip a receiver can read is set here (edge_runtime.profiles).
+    time_stride: int = 4
 
 
 def length_regulate(h: torch.Tensor, durations: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -100,26 +104,39 @@ class TTS(nn.Module):
             x = layer(x, pad)
         return x, pad
 
-    def predict_durations(self, log_dur: torch.Tensor, pad: torch.Tensor) -> torch.Tensor:
-        d = torch.clamp(torch.round(torch.exp(log_dur) - 1.0), min=1.0).to(torch.int64)
-        return d.masked_fill(pad, 0)
+    def predict_durations(self, log_dur: torch.Tensor, pad: torch.Tensor,
+                          length_scale: torch.Tensor | float | None = None) -> torch.Tensor:
+        """Frames per token. ``length_scale`` (piper's convention: > 1 slower)
+        scales the *rounded* prediction, so a calibrated 6-frame chip becomes
+        exactly round(6 * scale) frames, the same for every token."""
+        d = torch.clamp(torch.round(torch.exp(log_dur) - 1.0), min=1.0)
+        if length_scale is not None:
+            d = torch.clamp(torch.round(d * length_scale), min=1.0)
+        return d.to(torch.int64).masked_fill(pad, 0)
 
     def forward(
-        self, tokens: torch.Tensor, durations: torch.Tensor | None = None
+        self, tokens: torch.Tensor, durations: torch.Tensor | None = None,
+        length_scale: torch.Tensor | float | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """tokens (B, L) padded with PAD. Returns mel (B, T, n_mels), frame pad
         mask (B, T) and predicted log(1+duration) (B, L). `durations` (teacher)
-        overrides the predictor, as in FastSpeech training."""
+        overrides the predictor, as in FastSpeech training; otherwise
+        `length_scale` scales the predicted durations (predict_durations)."""
         h, pad = self.encode(tokens)
         log_dur = self.duration(h)
         if durations is None:
-            durations = self.predict_durations(log_dur, pad)
+            durations = self.predict_durations(log_dur, pad, length_scale)
+        mel, fpad = self.decode(h, durations)
+        return mel, fpad, log_dur
+
+    def decode(self, h: torch.Tensor, durations: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Encoder states (B, L, d) and frames per token -> mel (B, T, n_mels), frame pad mask."""
         frames, fpad = length_regulate(h, durations)
         x = frames + sinusoidal_pe(frames.shape[1], self.cfg.d, frames.device)
         for layer in self.decoder:
             x = layer(x, fpad)
         mel = self.proj(self.norm(x)).masked_fill(fpad.unsqueeze(-1), 0.0)
-        return mel, fpad, log_dur
+        return mel, fpad
 
 
 class FeedForward(nn.Module):
@@ -173,15 +190,20 @@ class ASR(nn.Module):
         super().__init__()
         self.cfg = cfg
         c = cfg.sub_channels
-        self.sub = nn.Sequential(nn.Conv2d(1, c, 3, stride=2, padding=1), nn.GELU(), nn.Conv2d(c, c, 3, stride=2, padding=1), nn.GELU())
+        if cfg.time_stride not in (2, 4):
+            raise ValueError(f"time_stride must be 2 or 4, got {cfg.time_stride}")
+        # The second conv keeps its kernel either way, so a stride-4
+        # checkpoint warm-starts a stride-2 receiver weight for weight.
+        t2 = 2 if cfg.time_stride == 4 else 1
+        self.sub = nn.Sequential(nn.Conv2d(1, c, 3, stride=2, padding=1), nn.GELU(),
+                                 nn.Conv2d(c, c, 3, stride=(t2, 2), padding=1), nn.GELU())
         f = ((cfg.n_mels + 1) // 2 + 1) // 2
         self.sub_proj = nn.Linear(c * f, cfg.d)
         self.blocks = nn.ModuleList(ConformerBlock(cfg) for _ in range(cfg.blocks))
         self.head = nn.Linear(cfg.d, cfg.vocab)
 
-    @staticmethod
-    def out_lengths(lengths: torch.Tensor) -> torch.Tensor:
-        for _ in range(2):
+    def out_lengths(self, lengths: torch.Tensor) -> torch.Tensor:
+        for _ in range(self.cfg.time_stride // 2):
             lengths = torch.div(lengths - 1, 2, rounding_mode="floor") + 1
         return lengths
 

@@ -41,7 +41,9 @@ class PSBundle:
         self.templates = temps
         self.asr_calls = 0
 
-    def tts_mel(self, ids) -> np.ndarray:
+    def tts_mel(self, ids, length_scale: float = 1.0) -> np.ndarray:
+        if length_scale != 1.0:
+            raise ValueError("the procedural synthesizer speaks one chip length (length_scale 1)")
         return logmel(normalize_rms(synth.synthesize(list(ids))))
 
     def asr_logits(self, mel: np.ndarray) -> np.ndarray:

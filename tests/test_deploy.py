@@ -285,6 +285,7 @@ BAD_CONFIGS = [
     ("to-range", b"[tx]\nto = 63\n", "tx.to: expected a robot id 0..62"),
     ("fec-range", b"[tx]\nfec = 4\n", "tx.fec: expected 1, 2 or 3"),
     ("fec-float", b"[tx]\nfec = 2.0\n", "tx.fec: expected 1, 2 or 3"),
+    ("profile-name", b'[tx]\nprofile = "fastest"\n', 'tx.profile: expected "fast", "normal" or "robust"'),
     ("volume-range", b"[tx]\nvolume = 1.5\n", "tx.volume: expected a number 0.0..1.0"),
     ("volume-nan", b"[tx]\nvolume = nan\n", "tx.volume: expected a number 0.0..1.0"),
     ("gain-zero", b"[rx]\ninput_gain = 0\n", "rx.input_gain: expected a number > 0"),
@@ -324,7 +325,7 @@ def test_config_unknown_key_lists_valid_keys(tmp_path):
     r = _service(tmp_path, "tx", cfg)
     assert r.returncode == 2
     assert "unknown key tx.volumn (did you mean tx.volume?)" in r.stderr
-    assert ("[tx] keys are: device, extra_args, fec, id, key, models_dir, reliable, to, volume"
+    assert ("[tx] keys are: device, extra_args, fec, id, key, models_dir, profile, reliable, to, volume"
             in r.stderr)
 
 
@@ -371,6 +372,7 @@ def test_config_valid_variants(tmp_path):
         extra_args = "--threads 2 --show-invalid"
         [tx]
         fec = 3
+        profile = "robust"
         to = 62
         volume = 1
         reliable = false
@@ -384,6 +386,7 @@ def test_config_valid_variants(tmp_path):
     r = _service(tmp_path, "tx", cfg)
     assert r.returncode == 0, r.stderr
     assert "--fec 3" in r.stdout and "--to 62" in r.stdout and "--gap 0.2" in r.stdout
+    assert "--profile robust" in r.stdout
 
 
 @needs_tomllib

@@ -90,7 +90,7 @@ def test_graph_signatures(out):
         tts = onnx.load(str(out / f"tts{suffix}.onnx")).graph
         asr = onnx.load(str(out / f"asr{suffix}.onnx")).graph
         i64, f32 = onnx.TensorProto.INT64, onnx.TensorProto.FLOAT
-        assert sig(tts.input) == {"tokens": (i64, [1, "L"])}
+        assert sig(tts.input) == {"tokens": (i64, [1, "L"]), "length_scale": (f32, [1])}
         assert sig(tts.output) == {"mel": (f32, [1, "T", 40]), "durations": (i64, [1, "L"])}
         assert sig(asr.input) == {"mel": (f32, [1, "T", 40])}
         assert sig(asr.output) == {"logits": (f32, [1, "T_out", 128])}
@@ -159,7 +159,7 @@ def test_int8_size_budget(manifest, out):
 # ----------------------------------------------------------------------------- manifest
 def test_manifest(manifest, out, checkpoint):
     assert set(manifest) == TOP_KEYS
-    assert manifest["format"] == "artoo-models" and manifest["format_version"] == 1
+    assert manifest["format"] == "artoo-models" and manifest["format_version"] == 2
     assert manifest["vocabulary"] == vocab.TOKENS and len(manifest["vocabulary"]) == 128
     assert manifest["audio"] == AUDIO.to_dict() and manifest["frame"] == FRAME.to_dict()
     assert manifest["griffin_lim"]["n_iter"] == AUDIO.gl_iters

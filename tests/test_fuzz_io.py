@@ -299,7 +299,7 @@ class GarbageASR:
     def __init__(self, seed: int) -> None:
         self.rng = np.random.default_rng(seed)
 
-    def tts_mel(self, ids):
+    def tts_mel(self, ids, length_scale=1.0):
         from edge_runtime.mel import logmel, normalize_rms
 
         return logmel(normalize_rms(synth.synthesize(list(ids))))

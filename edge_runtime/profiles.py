@@ -1,0 +1,86 @@
+"""Speaking-rate profiles: how fast a transmitter speaks, the way GGWave
+offers normal / fast / fastest.
+
+A profile scales the TTS's token durations (``length_scale``, piper's
+convention: above 1 is slower) and picks the default FEC level. The receiver
+needs no setting: its ASR was trained across the whole duration range (20 ms
+CTC frames, so even the 30 ms chip gets 1.5 frames a token), and the framing
+carries nothing profile-specific.
+
+=======  =====  ===========  ======  =================================================
+profile  chip   length_scale  --fec  for
+=======  =====  ===========  ======  =================================================
+fast     30 ms  0.5          1       short range, quiet rooms: the most symbols a second
+                                     (and 50 / 80 ms of lead / tail silence, not 100 / 150)
+normal   60 ms  1.0          2       the default: rooms, noise down to about -5 dB
+robust   90 ms  1.5          2       far rooms, long reverb, loud noise: more energy a token
+=======  =====  ===========  ======  =================================================
+
+A longer chip leaves fewer tokens in the model's 3 s window, so a robust
+segment holds at most 31 tokens (``max_segment_tokens``) and longer messages
+take more segments.
+"""
+from __future__ import annotations
+
+import difflib
+from dataclasses import dataclass, replace
+
+from .config import AUDIO, FRAME, FrameConfig
+
+
+@dataclass(frozen=True)
+class Profile:
+    name: str
+    length_scale: float     # TTS durations x this
+    fec: int                # default FEC level (edge_runtime.framing.LEVELS)
+    summary: str
+    # Silence around each segment. audio_io.play already pads 30 ms in front
+    # and the tail PortAudio drops, so the fast profile keeps only a margin.
+    lead_s: float = FRAME.lead_s
+    tail_s: float = FRAME.tail_s
+
+    @property
+    def frame(self) -> FrameConfig:
+        """The frame layout this profile speaks (FRAME with its lead and tail)."""
+        return replace(FRAME, lead_s=self.lead_s, tail_s=self.tail_s)
+
+    @property
+    def frames_per_token(self) -> int:
+        return max(1, int(round(AUDIO.frames_per_token * self.length_scale)))
+
+    @property
+    def chip_s(self) -> float:
+        return self.frames_per_token * AUDIO.hop / AUDIO.sample_rate
+
+    @property
+    def max_segment_tokens(self) -> int:
+        """SOS..EOS of one segment: what fits the model window, two chips of margin."""
+        return min(FRAME.max_segment_tokens, FRAME.max_tts_frames // self.frames_per_token - 2)
+
+
+PROFILES: dict[str, Profile] = {
+    p.name: p for p in (
+        Profile("fast", 0.5, 1, "30 ms chips, light FEC: short range and quiet rooms",
+                lead_s=0.05, tail_s=0.08),
+        Profile("normal", 1.0, 2, "60 ms chips, default FEC: rooms and everyday noise"),
+        Profile("robust", 1.5, 2, "90 ms chips: far rooms, long reverb, loud noise"),
+    )
+}
+DEFAULT_PROFILE = "normal"
+
+
+class ProfileError(ValueError):
+    """An unknown profile name."""
+
+
+def get(profile: str | Profile | None = None) -> Profile:
+    """A profile by name (None: the default). Raises ProfileError naming the
+    nearest valid names."""
+    if isinstance(profile, Profile):
+        return profile
+    name = DEFAULT_PROFILE if profile is None else str(profile).strip().lower()
+    if name in PROFILES:
+        return PROFILES[name]
+    near = difflib.get_close_matches(name, list(PROFILES), n=1)
+    hint = f" (did you mean {near[0]}?)" if near else ""
+    raise ProfileError(f"unknown profile {profile!r}{hint}; profiles are: {', '.join(PROFILES)}")
