@@ -43,7 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Alignment", "constrained_path", "greedy_runs", "BLANK"]
+__all__ = ["Alignment", "constrained_path", "greedy_runs", "log_softmax", "BLANK"]
 
 BLANK = 0
 _NEG = np.float32(-np.inf)
@@ -68,6 +68,13 @@ class Alignment:
     frames: np.ndarray
     margin: np.ndarray
     posterior: np.ndarray
+
+
+def log_softmax(x: np.ndarray) -> np.ndarray:
+    """Log-softmax over the last axis, float32 (CTC logits -> log-posteriors)."""
+    m = np.max(x, axis=-1, keepdims=True)
+    z = x - m
+    return (z - np.log(np.sum(np.exp(z), axis=-1, keepdims=True))).astype(np.float32, copy=False)
 
 
 def constrained_path(logp: np.ndarray, n: int,

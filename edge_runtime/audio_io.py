@@ -250,7 +250,7 @@ def _sf_reason(err: BaseException) -> str:
     return _one_line(reason).rstrip(".")
 
 
-def _downmix(x: np.ndarray) -> np.ndarray:
+def downmix(x: np.ndarray) -> np.ndarray:
     """(n, ch) -> (n,) channel average (column sums: far faster than mean(axis=1))."""
     if x.shape[1] == 1:
         return x[:, 0]
@@ -394,7 +394,7 @@ def _blocks(p: str, f: Any, sample_rate: int, block_frames: int) -> Iterator[np.
             if data.shape[0] == 0:
                 break
             got += data.shape[0]
-            mono = _downmix(data)
+            mono = downmix(data)
             if not np.all(np.isfinite(mono)):
                 mono = np.nan_to_num(mono, nan=0.0, posinf=1.0, neginf=-1.0)
             out = mono if rs is None else rs.process(mono)
@@ -427,7 +427,7 @@ def load_wav(path: str | os.PathLike, sample_rate: int = AUDIO.sample_rate) -> n
         raise AudioIOError(f"{p}: cannot read as audio ({_sf_reason(e)})") from e
     if data.shape[0] == 0:
         raise AudioIOError(f"{p}: contains no audio (0 frames)")
-    mono = _downmix(data)
+    mono = downmix(data)
     if not np.all(np.isfinite(mono)):   # float files can carry NaN/inf; never pass them on
         mono = np.nan_to_num(mono, nan=0.0, posinf=1.0, neginf=-1.0)
     if sr_in != sample_rate:
@@ -672,7 +672,7 @@ class RingBuffer:
         """Append samples (shape (n,) or (n, channels): channels are averaged)."""
         x = np.asarray(chunk, dtype=np.float32)
         if x.ndim == 2:
-            x = _downmix(x)
+            x = downmix(x)
         x = x.reshape(-1)
         n, cap = x.shape[0], self.capacity
         if n == 0:
@@ -748,7 +748,7 @@ def open_input_stream(device: int | str | None, sample_rate: int = AUDIO.sample_
     def callback(indata, frames, time_info, status):  # PortAudio thread
         if status.input_overflow:
             ring.note_input_overflow()
-        ring.write(indata[:, 0] if indata.shape[1] == 1 else _downmix(indata))
+        ring.write(indata[:, 0] if indata.shape[1] == 1 else downmix(indata))
 
     native: list[str] = []
     try:
@@ -1028,7 +1028,7 @@ def play(wav: np.ndarray, device: int | str | None = None,
         raise ValueError(f"volume must be >= 0, got {volume!r}")
     x = np.asarray(wav, dtype=np.float32)
     if x.ndim == 2:
-        x = _downmix(x)
+        x = downmix(x)
     x = np.clip(np.nan_to_num(x.reshape(-1), nan=0.0) * np.float32(volume), -1.0, 1.0)
     x = np.concatenate([np.zeros(int(round(max(0.0, lead_s) * sample_rate)), np.float32), x,
                         np.zeros(int(round(PLAY_TAIL_S * sample_rate)), np.float32)])

@@ -464,6 +464,20 @@ def _parse_data(data: Sequence[int], level: int, corrected: int) -> Segment | No
                    corrected)
 
 
+def guess_payload(tokens: Sequence[int]) -> list[int]:
+    """Best-effort payload of a segment that failed its checks (for reports
+    and diagnostics, never delivered): the SOS..EOS span without the header
+    digits and the parity a default-level frame of that length would carry."""
+    toks = [int(t) for t in tokens]
+    if toks and toks[0] == SOS:
+        toks = toks[1:]
+    if toks and toks[-1] == EOS:
+        toks = toks[:-1]
+    d = DATA_LENGTH[DEFAULT_LEVEL].get(len(toks))
+    body = toks[SINGLE_HEADER: d] if d else toks[SINGLE_HEADER: -CHECK_SYMBOLS]
+    return [t for t in body if t in PAYLOAD_IDS]
+
+
 def decode_word(word: Sequence[int], level: int, erasures: Sequence[int] = ()) -> Segment | None:
     """FEC-decode the symbols between SOS and EOS (one candidate) and parse
     them. ``erasures``: positions whose symbols are unreliable. Never raises

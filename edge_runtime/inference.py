@@ -24,6 +24,7 @@ import numpy as np
 import onnxruntime as ort
 
 from . import manifest as manifest_format
+from .align import log_softmax
 from .config import AUDIO, AudioConfig, FrameConfig
 from .manifest import MANIFEST, ModelError
 from .vocab import VOCAB_SIZE, ctc_greedy
@@ -83,12 +84,6 @@ def _session(data: bytes, threads: int, where: Path) -> ort.InferenceSession:
         return ort.InferenceSession(data, so, providers=["CPUExecutionProvider"])
     except Exception as e:  # noqa: BLE001 - onnxruntime raises several types
         raise ModelError(f"{where}: onnxruntime cannot load the graph: {_first_line(e)}") from e
-
-
-def _log_softmax(x: np.ndarray) -> np.ndarray:
-    m = np.max(x, axis=-1, keepdims=True)
-    z = x - m
-    return (z - np.log(np.sum(np.exp(z), axis=-1, keepdims=True))).astype(np.float32, copy=False)
 
 
 class ModelBundle:
@@ -224,7 +219,7 @@ class ModelBundle:
         if x.ndim != 2 or x.shape[1] != AUDIO.n_mels or x.shape[0] < 1:
             raise ValueError(f"mel must be (T, {AUDIO.n_mels}) with T >= 1, got shape {np.shape(mel)}")
         logits = self._need("asr").run(None, {"mel": np.ascontiguousarray(x)[None]})[0][0]
-        return _log_softmax(logits)
+        return log_softmax(logits)
 
     def asr_greedy(self, mel: np.ndarray) -> list[int]:
         """Greedy CTC decode of a log-mel: token ids (blanks and repeats collapsed)."""

@@ -149,70 +149,6 @@ class _SegInfo:
     snr_db: float | None
 
 
-class _StreamResampler:
-    """Chunk-size independent band-limited resampling on overlapping blocks
-    (audio_io.resample on [margin | core | margin], the core kept)."""
-
-    def __init__(self, sr_in: int, sr_out: int) -> None:
-        from . import audio_io
-
-        self._resample = audio_io.resample
-        self.sr_in, self.sr_out = int(sr_in), int(sr_out)
-        g = math.gcd(self.sr_in, self.sr_out)
-        self.up, self.down = self.sr_out // g, self.sr_in // g
-        d = self.down
-        self.margin = -(-max(int(0.05 * sr_in), 2048) // d) * d
-        self.core = -(-int(0.25 * sr_in) // d) * d
-        self._buf = np.zeros(self.margin, np.float32)   # left context (virtual zeros)
-        self._in = 0          # real input samples received
-        self._out = 0         # output samples produced
-
-    def push(self, x: np.ndarray) -> np.ndarray:
-        self._buf = np.concatenate([self._buf, np.asarray(x, np.float32)])
-        self._in += len(x)
-        m, c, up, d = self.margin, self.core, self.up, self.down
-        outs = []
-        while len(self._buf) >= 2 * m + c:
-            y = self._resample(self._buf[: 2 * m + c], self.sr_in, self.sr_out)
-            outs.append(y[m * up // d : (m + c) * up // d])
-            self._buf = self._buf[c:]
-        out = np.concatenate(outs) if outs else np.zeros(0, np.float32)
-        self._out += len(out)
-        return out
-
-    def flush(self) -> np.ndarray:
-        m, up, d = self.margin, self.up, self.down
-        total = -(-self._in * up // d)
-        rest = len(self._buf) - m
-        if rest <= 0 or total <= self._out:
-            return np.zeros(0, np.float32)
-        blk = np.concatenate([self._buf, np.zeros(m, np.float32)])
-        y = self._resample(blk, self.sr_in, self.sr_out)
-        out = y[m * up // d :][: total - self._out]
-        self._out += len(out)
-        self._buf = self._buf[-m:]
-        return out
-
-
-def _log_softmax(x: np.ndarray) -> np.ndarray:
-    m = x.max(axis=1, keepdims=True)
-    return x - (m + np.log(np.exp(x - m).sum(axis=1, keepdims=True)))
-
-
-def _guess_payload(tokens: Sequence[int]) -> list[int]:
-    """Best-effort payload of a segment that failed its checks: the SOS..EOS
-    span without the header digits and the parity a default-level frame of
-    that length would carry."""
-    toks = [int(t) for t in tokens]
-    if toks and toks[0] == vocab.SOS:
-        toks = toks[1:]
-    if toks and toks[-1] == vocab.EOS:
-        toks = toks[:-1]
-    d = framing.DATA_LENGTH[framing.DEFAULT_LEVEL].get(len(toks))
-    body = toks[framing.SINGLE_HEADER : d] if d else toks[framing.SINGLE_HEADER : -framing.CHECK_SYMBOLS]
-    return [t for t in body if t in framing.PAYLOAD_IDS]
-
-
 def _margins(lp: np.ndarray, frames: np.ndarray, labels: Sequence[int]) -> np.ndarray:
     """Per token: log-prob of its label minus the best other non-blank label,
     at the token's best frame (low = a likely error, erased first)."""
@@ -289,8 +225,7 @@ class Receiver:
         if int(sample_rate) <= 0:
             raise ValueError(f"sample_rate must be positive, got {sample_rate}")
         self.sample_rate = int(sample_rate)
-        self._resampler = (None if self.sample_rate == SR
-                           else _StreamResampler(self.sample_rate, SR))
+        self._resampler = None if self.sample_rate == SR else self._new_resampler()
         self.threshold = float(threshold)
         self.early_step = max(HOP, int(round(early_step_s * SR)))
         self.min_invalid_tokens = int(min_invalid_tokens)
@@ -357,16 +292,23 @@ class Receiver:
     def buffered_samples(self) -> int:
         return len(self._buf)
 
+    def _new_resampler(self) -> Any:
+        from .audio_io import StreamResampler   # soundfile is not needed at 16 kHz
+
+        return StreamResampler(self.sample_rate, SR)
+
     def feed(self, chunk: np.ndarray) -> list[Message]:
         """Add samples; returns the messages that became complete."""
         x = np.asarray(chunk, dtype=np.float32)
-        if x.ndim == 2:                      # (n, channels): downmix
-            x = x.mean(axis=1, dtype=np.float32) if x.shape[1] else np.zeros(0, np.float32)
+        if x.ndim == 2:                      # (n, channels)
+            from .audio_io import downmix
+
+            x = downmix(x) if x.shape[1] else np.zeros(0, np.float32)
         x = x.reshape(-1)
         if x.size and not np.all(np.isfinite(x)):
             x = np.nan_to_num(x, nan=0.0, posinf=1.0, neginf=-1.0)
         if self._resampler is not None:
-            x = self._resampler.push(x)
+            x = self._resampler.process(x)
         return self._feed16(x)
 
     def flush(self) -> list[Message]:
@@ -375,7 +317,7 @@ class Receiver:
         out: list[Message] = []
         if self._resampler is not None:
             out += self._feed16(self._resampler.flush())
-            self._resampler = _StreamResampler(self.sample_rate, SR)
+            self._resampler = self._new_resampler()
         # Zeros for the scanner only (not the buffer or the clock): every chirp
         # in the real audio is scored in full and decided by push() itself,
         # whatever flush() does at the very end of its stream.
@@ -583,7 +525,7 @@ class Receiver:
             return empty
         if lp.ndim != 2 or lp.shape[0] == 0:
             return empty
-        lp = _log_softmax(lp)   # a no-op for the bundle's log-probs; stand-ins may return logits
+        lp = align.log_softmax(lp)   # a no-op for the bundle's log-probs; stand-ins may return logits
         return self._read(p, lp, lp.argmax(axis=1), n_real, n, shift)
 
     def _final(self, p: _Pending) -> _Attempt | None:
@@ -647,7 +589,7 @@ class Receiver:
             n = min(old.logp.shape[0], cur.logp.shape[0])
             if n < 8:
                 continue
-            lp = _log_softmax(old.logp[:n] + cur.logp[:n])
+            lp = align.log_softmax(old.logp[:n] + cur.logp[:n])
             n_real = int(round(cur.n_real * n / cur.logp.shape[0]))
             att = self._read(p, lp, lp.argmax(axis=1), n_real, cur.length, cur.shift, full=True)
             tried += 1
@@ -894,7 +836,7 @@ class Receiver:
         if att is None or len(att.tokens) < self.min_invalid_tokens:
             return []
         self.stats["invalid"] += 1
-        payload = _guess_payload(att.tokens)
+        payload = framing.guess_payload(att.tokens)
         log.debug("detection at %.2f s failed its checks (%d tokens)", p.chirp_start / SR,
                   len(att.tokens))
         return [Message(text=vocab.decode(payload), tokens=payload, valid=False,

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from edge_runtime import vocab
+from edge_runtime import framing, vocab
 
 _C = [f"<{c}>" for c in vocab.COMMANDS]
 _MOVE = ["<FWD>", "<BWD>", "<LEFT>", "<RIGHT>", "<UP>", "<DOWN>", "<ROTATE>"]
@@ -78,7 +78,7 @@ def make_message(rng: np.random.Generator) -> list[int]:
 def random_payload(rng: np.random.Generator) -> list[int]:
     """A uniformly random payload over every payload id (UNK excluded), 5-40
     tokens: every token and token pair, not just what the corpus favours."""
-    ids = [i for i in range(vocab.SPACE, vocab.VOCAB_SIZE) if i != vocab.UNK]
+    ids = sorted(framing.PAYLOAD_IDS)
     return [int(x) for x in rng.choice(ids, size=int(rng.integers(5, 41)))]
 
 

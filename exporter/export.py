@@ -111,9 +111,6 @@ QUANT_METHODS = {
 }
 DEFAULT_INT8 = "dyn-matmul-u8-wconv"
 
-# Payload tokens the link carries: space, letters, digits, punctuation, commands.
-PAYLOAD_IDS = np.array([vocab.SPACE, *range(vocab.FIRST_LETTER, vocab.FIRST_RESERVED), *range(vocab.FIRST_COMMAND, vocab.VOCAB_SIZE)])
-DIGIT_IDS = np.arange(vocab.FIRST_LETTER, vocab.FIRST_LETTER + 64)  # framing digits (see data.framed)
 
 
 class ExportError(Exception):

@@ -7,7 +7,6 @@ import torch.nn.functional as F
 
 from edge_runtime import vocab
 
-from .models import ASR
 
 
 def ctc(asr: torch.nn.Module, mel: torch.Tensor, mel_len: torch.Tensor, tokens: torch.Tensor, tok_len: torch.Tensor) -> torch.Tensor:

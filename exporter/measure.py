@@ -24,7 +24,7 @@ from typing import Callable
 import numpy as np
 
 from edge_runtime import framing, vocab
-from edge_runtime.griffinlim import vocode
+from edge_runtime.config import AUDIO, FRAME
 from edge_runtime.mel import logmel, normalize_rms
 from edge_runtime.preamble import assemble, message_offset
 from edge_runtime.synth import synthesize
@@ -87,30 +87,32 @@ ROWS: dict[str, Channel] = {
 
 
 def payload_of(tokens: list[int]) -> list[int]:
-    """Payload of a decoded segment: the CRC-checked one if it parses, else the
-    tokens between SOS and EOS minus the 3 header and 3 CRC digits."""
+    """Payload of a decoded segment: the checked one if it parses, else the
+    receiver's best guess (framing.guess_payload, what an invalid report shows)."""
     seg = framing.parse_segment(tokens)
     if seg is not None:
         return list(seg.payload)
-    s = tokens.index(vocab.SOS) + 1 if vocab.SOS in tokens else 0
-    e = len(tokens) - 1 - tokens[::-1].index(vocab.EOS) if vocab.EOS in tokens[s:] else len(tokens)
-    body = tokens[s:e]
-    return body[3:-3] if len(body) > 6 else []
+    return framing.guess_payload(tokens)
 
 
 def decode_window(bundle, wav: np.ndarray, drift: float, n_tokens: int) -> tuple[list[int], bool]:
     r = 1.0 + drift
     start = int(round(message_offset() * r))
-    length = int((n_tokens * 960 + 2400) * r)
+    length = int((n_tokens * AUDIO.chip_samples + FRAME.tail_s * AUDIO.sample_rate) * r)
     m = logmel(normalize_rms(wav[start : start + length]))
     toks = vocab.ctc_greedy(bundle.asr_logits(m).argmax(-1))
     return toks, framing.parse_segment(toks) is not None
 
 
 def token_audio(bundle, seq: list[int], path: str) -> np.ndarray:
+    """One segment's token audio: the procedural synthesizer (``ps_wav``) or
+    the deployment path (Transmitter.token_audio: TTS, Griffin-Lim, peak)."""
     if path == "ps_wav":
         return synthesize(seq)
-    return ch.peak_normalize(vocode(bundle.tts_mel(seq)))
+    from edge_runtime.seqstate import SeqStore
+    from edge_runtime.transmitter import Transmitter
+
+    return Transmitter(bundle=bundle, seq_store=SeqStore(persist=False)).token_audio(seq)
 
 
 def measure(bundle, payloads: list[list[int]], paths: list[str], rows: list[str], seed: int = 0, progress: bool = True) -> dict:

@@ -58,7 +58,6 @@ from .models import ASR, TTS, ASRConfig, TTSConfig, count_params
 
 log = logging.getLogger("artoo.train")
 FPT = AUDIO.frames_per_token
-DIGIT0 = vocab.FIRST_LETTER
 
 
 # ----------------------------------------------------------------------------- schedule
