@@ -183,7 +183,8 @@ def shoebox_rir(rt60: float, distance_m: float, rng: np.random.Generator | None 
     room = pra.ShoeBox(dim, fs=SR, materials=pra.Material(e_abs), max_order=min(order, max_order))
     for _ in range(100):
         src = np.array([rng.uniform(0.5, dim[0] - 0.5), rng.uniform(0.5, dim[1] - 0.5), rng.uniform(0.3, 1.2)])
-        ang = rng.uniform(0, 2 * np.pi)
+        # mostly along the room's long axis, so that long distances fit
+        ang = rng.uniform(-0.5, 0.5) + (np.pi if rng.random() < 0.5 else 0.0)
         mic = src + np.array([distance_m * np.cos(ang), distance_m * np.sin(ang), rng.uniform(-0.2, 0.2)])
         if np.all(mic[:2] > 0.5) and np.all(mic[:2] < dim[:2] - 0.5) and 0.2 < mic[2] < dim[2] - 0.2:
             break

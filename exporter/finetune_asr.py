@@ -34,7 +34,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from edge_runtime import vocab
+from edge_runtime import framing, vocab
 from edge_runtime.config import AUDIO, FRAME
 from edge_runtime.griffinlim import vocode
 
@@ -47,7 +47,7 @@ from .losses import ctc
 
 log = logging.getLogger("artoo.finetune")
 
-VAL_CHANNELS = ("train", "harsh", "rt60_1.2s", "random_ids")
+VAL_CHANNELS = ("train", "harsh", "rt60_1.2s", "random_ids", "doubled")
 # Validation sets spoken at another rate than the shipped chip (--fpt): name ->
 # (frames per token, channel kind).
 RATE_CHANNELS = {"fast": (3, "train"), "slow": (9, "harsh")}
@@ -89,8 +89,21 @@ def random_payloads(n: int, seed: int) -> list[list[int]]:
     return [random_payload(rng) for _ in range(n)]
 
 
+def doubled_payloads(n: int, seed: int) -> list[list[int]]:
+    """n payloads of 3-12 symbols with every symbol repeated 2-3 times in a
+    row. A 20 ms CTC frame gives a 60 ms chip three frames, and a receiver
+    that never sees repeats labels every frame and merges "66" into "6"."""
+    rng = np.random.default_rng([seed, 66])
+    ids = sorted(framing.PAYLOAD_IDS)
+    out = []
+    for _ in range(n):
+        syms = rng.choice(ids, size=int(rng.integers(3, 13)))
+        out.append([int(t) for t in syms for _ in range(int(rng.choice([2, 2, 3])))][:40])
+    return out
+
+
 def draw_channel(rng: np.random.Generator, kind: str) -> ch.ChannelParams:
-    if kind in ("train", "random_ids"):
+    if kind in ("train", "random_ids", "doubled"):
         return ch.sample_channel(rng)
     if kind == "harsh":
         return ch.sample_harsh_channel(rng)
@@ -122,15 +135,16 @@ class Batches(torch.utils.data.IterableDataset):
             yield mel, mel_len, tok, tok_len
 
 
-def validation_set(cache: list, random_cache: list, seed: int = 11,
+def validation_set(cache: list, random_cache: list, doubled_cache: list, seed: int = 11,
                    rate_caches: dict | None = None) -> dict[str, list[tuple[list[int], np.ndarray]]]:
     """Fixed channel draws: the same mels every validation. "random_ids" is the
-    co-training channel on uniformly random payloads; ``rate_caches`` adds the
+    co-training channel on uniformly random payloads, "doubled" on
+    doubled_payloads; ``rate_caches`` adds the
     RATE_CHANNELS sets (name -> cache spoken at that rate)."""
     out = {}
     for kind in VAL_CHANNELS:
         rng = np.random.default_rng([seed, len(kind)])
-        items = random_cache if kind == "random_ids" else cache
+        items = {"random_ids": random_cache, "doubled": doubled_cache}.get(kind, cache)
         out[kind] = [(seq, receive_window(wav, draw_channel(rng, kind), rng)) for seq, wav in items]
     for name, items in (rate_caches or {}).items():
         rng = np.random.default_rng([seed, len(name), 5])
@@ -173,6 +187,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated frames per token the training audio is spoken at "
                         "(speaking-rate profiles), e.g. 3,4,5,6,7,8,9; with more than one, the "
                         "fast/slow validation sets are added")
+    p.add_argument("--doubled-frac", type=float, default=0.0,
+                   help="fraction of the cached messages whose every symbol is repeated 2-3 "
+                        "times (doubled_payloads); needed once CTC frames are shorter than a chip")
     p.add_argument("--val-size", type=int, default=64)
     p.add_argument("--val-every", type=int, default=250)
     p.add_argument("--ckpt-every", type=int, default=100)
@@ -180,6 +197,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="data worker processes (0 = inline)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--reset-best", action="store_true",
+                   help="with --resume: forget the best validation so far (the validation sets changed)")
     p.add_argument("--quiet", action="store_true")
     return p
 
@@ -225,12 +244,14 @@ def main(argv: list[str] | None = None) -> int:
         asr.load_state_dict(st["asr"])
         opt.load_state_dict(st["finetune"]["opt"])
         sched.load_state_dict(st["finetune"]["sched"])
-        step, best = st["finetune"]["step"], st["finetune"]["best"]
+        step, best = st["finetune"]["step"], (float("inf") if a.reset_best else st["finetune"]["best"])
         log.info("resumed at step %d (best %.3f)", step, best)
 
     corpus = build_corpus()
     n_random = int(round(a.cache * a.random_frac))
-    payloads = corpus["train"][: a.cache - n_random] + random_payloads(n_random, a.seed)
+    n_doubled = int(round(a.cache * a.doubled_frac))
+    payloads = (corpus["train"][: a.cache - n_random - n_doubled] + random_payloads(n_random, a.seed)
+                + doubled_payloads(n_doubled, a.seed))
     cache = token_audio_cache(tts, payloads, a.seed, not a.quiet, fpts)
     rates = {}
     if len(fpts) > 1:
@@ -238,6 +259,7 @@ def main(argv: list[str] | None = None) -> int:
                  for k, (name, (f, _)) in enumerate(RATE_CHANNELS.items())}
     vset = validation_set(token_audio_cache(tts, corpus["val"][: a.val_size], a.seed + 1, False),
                           token_audio_cache(tts, random_payloads(a.val_size, a.seed + 1000), a.seed + 2, False),
+                          token_audio_cache(tts, doubled_payloads(a.val_size, a.seed + 1000), a.seed + 5, False),
                           rate_caches=rates)
     data = Batches(cache, a.batch_size, a.seed + step, a.p_harsh)
     it = iter(torch.utils.data.DataLoader(data, batch_size=None, num_workers=a.workers,

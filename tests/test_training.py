@@ -116,3 +116,30 @@ def test_finetune_asr_smoke(tmp_path):
     assert main(args + ["--resume"]) == 0
     assert torch.load(tmp_path / "last.pt", weights_only=False)["finetune"]["step"] == 4
     assert main(["--checkpoint", str(tmp_path / "missing.pt"), "--out", str(tmp_path)]) == 2
+
+
+def test_finetune_asr_across_rates_and_strides(tmp_path):
+    """--time-stride 2 warm-starts from the stride-4 checkpoint, --fpt speaks
+    the cache at several rates (fast/slow validation sets), --doubled-frac adds
+    repeated symbols; a resume keeps the run's stride."""
+    from pathlib import Path
+
+    from exporter.finetune_asr import doubled_payloads, fitting_fpt, main
+
+    ckpt = str(Path(__file__).resolve().parents[1] / "models" / "artoo.pt")
+    args = ["--checkpoint", ckpt, "--steps", "2", "--batch-size", "2", "--cache", "6", "--val-size", "2",
+            "--val-every", "2", "--ckpt-every", "2", "--workers", "0", "--quiet", "--out", str(tmp_path),
+            "--time-stride", "2", "--fpt", "3,6,9", "--doubled-frac", "0.5"]
+    assert main(args) == 0
+    st = torch.load(tmp_path / "last.pt", weights_only=False)
+    assert st["asr_cfg"]["time_stride"] == 2
+    val = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()][-1]["val"]
+    assert {"fast", "slow", "doubled"} <= set(val)
+    args[args.index("--steps") + 1] = "3"
+    no_stride = [a for i, a in enumerate(args) if a != "--time-stride" and args[i - 1] != "--time-stride"]
+    assert main(no_stride + ["--resume"]) == 0
+    assert torch.load(tmp_path / "last.pt", weights_only=False)["asr_cfg"]["time_stride"] == 2
+    assert main(args[:-4] + ["--fpt", "3,x"]) == 2
+    for p in doubled_payloads(20, 0):
+        assert 2 <= len(p) <= 40 and any(a == b for a, b in zip(p, p[1:]))
+    assert fitting_fpt(48, 9) == 6 and fitting_fpt(20, 9) == 9
