@@ -194,8 +194,10 @@ def shoebox_rir(rt60: float, distance_m: float, rng: np.random.Generator | None 
     room.add_microphone(mic)
     room.compute_rir()
     h = np.asarray(room.rir[0][0], np.float64)
-    peak = int(np.argmax(np.abs(h)))
-    h = h[max(0, peak - 16):]                    # keep the propagation delay out of the window cut
+    # start at the direct path (the first arrival within 10 dB of the
+    # strongest; a floor bounce can be stronger), not at the propagation delay
+    first = int(np.flatnonzero(np.abs(h) >= 0.3 * np.max(np.abs(h)))[0])
+    h = h[max(0, first - 16):]
     return (h / (np.max(np.abs(h)) + 1e-12)).astype(np.float32)
 
 

@@ -40,8 +40,11 @@ def test_noise_loop_is_chunk_size_independent():
     assert 0.9 < np.std(a) < 1.1 and np.all(np.isfinite(a))
 
 
-@pytest.mark.parametrize("name", ["mixed_5dB", "drift+2%", "drift-2%", "room_real_10dB", "clip"])
+@pytest.mark.parametrize("name", ["mixed_5dB", "drift+2%", "drift-2%", "room_real_10dB", "clip",
+                                  "simroom_3m_real_5dB"])
 def test_stream_places_chirps_where_it_says(ps_synth, name):
+    if S.CONDITIONS[name].sim_room_m:
+        pytest.importorskip("pyroomacoustics")
     texts = S.test_messages(4, seed=1)
     st = S.build_stream(ps_synth, texts, S.CONDITIONS[name], seed=1)
     st2 = S.build_stream(ps_synth, texts, S.CONDITIONS[name], seed=1)
@@ -50,9 +53,11 @@ def test_stream_places_chirps_where_it_says(ps_synth, name):
     # every sent chirp is where the stream says (a low threshold: a measured
     # room can push a chirp's score below the detector's 0.3)
     found = [d.chirp_start / S.SR for d in preamble.find_preambles(st.wav, threshold=0.15)]
+    # in a simulated room a reflection can merge with the direct path
+    tol = 0.025 if S.CONDITIONS[name].sim_room_m else 0.01
     for s in st.sent:
-        assert min(abs(s.chirp_s - f) for f in found) < 0.01, (s.chirp_s, found)
-    if not S.CONDITIONS[name].room:
+        assert min(abs(s.chirp_s - f) for f in found) < tol, (s.chirp_s, found)
+    if not (S.CONDITIONS[name].room or S.CONDITIONS[name].sim_room_m):
         assert len(preamble.find_preambles(st.wav)) == len(texts)
     gaps = [b.chirp_s - a.end_s for a, b in zip(st.sent, st.sent[1:])]
     k = 1.0 + S.CONDITIONS[name].drift
