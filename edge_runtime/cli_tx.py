@@ -247,8 +247,11 @@ def _main(argv: list[str] | None) -> int:
         raise CliError(str(e)) from e
     if a.listen is not None:
         return _send_listening(a, key, lock)
-    tx = Transmitter(bundle=load_bundle(a.models, a.threads, roles=("tts",)), gl_iters=a.gl_iters,
-                     sender=0 if a.id is None else a.id, fec=a.fec, key=key, profile=a.profile)
+    try:
+        tx = Transmitter(bundle=load_bundle(a.models, a.threads, roles=("tts",)), gl_iters=a.gl_iters,
+                         sender=0 if a.id is None else a.id, fec=a.fec, key=key, profile=a.profile)
+    except profiles.ProfileError as e:
+        raise CliError(str(e)) from e
     sr = tx.sample_rate
     gap = np.zeros(int(round(a.gap * sr)), np.float32)
     parts: list[np.ndarray] = []
@@ -297,9 +300,12 @@ def _send_listening(a: argparse.Namespace, key, lock: PlayLock) -> int:
     from .link import DeliveryError, Link
 
     audio_io.find_device(a.listen, kind="input")          # unknown device: exit 2
-    link = Link(0 if a.id is None else a.id, mic=a.listen, speaker=a.device, key=key,
-                fec=a.fec, profile=a.profile, retries=a.retries, bundle=load_bundle(a.models, a.threads),
-                volume=a.volume, ack=False, play=lock.wrap(audio_io.play))
+    try:
+        link = Link(0 if a.id is None else a.id, mic=a.listen, speaker=a.device, key=key,
+                    fec=a.fec, profile=a.profile, retries=a.retries, bundle=load_bundle(a.models, a.threads),
+                    volume=a.volume, ack=False, play=lock.wrap(audio_io.play))
+    except profiles.ProfileError as e:
+        raise CliError(str(e)) from e
     failed = bad = sent = 0
     try:
         for label, text in _messages(a.text, a.idle_timeout):

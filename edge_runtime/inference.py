@@ -148,6 +148,12 @@ class ModelBundle:
         return self._dir
 
     @property
+    def profiles(self) -> tuple[str, ...]:
+        """The speaking-rate profiles this export's receiver was trained to
+        read (artoo.json "profiles"; edge_runtime.profiles)."""
+        return manifest_format.decodable_profiles(self._manifest)
+
+    @property
     def audio(self) -> AudioConfig:
         """The export's audio settings (artoo.json "audio"); the keys the
         graphs depend on equal the runtime's (checked at load)."""

@@ -36,6 +36,13 @@ GRAPH_IO: dict[str, dict[str, Any]] = {
 }
 
 
+def decodable_profiles(manifest: dict[str, Any]) -> tuple[str, ...]:
+    """The speaking-rate profiles (edge_runtime.profiles) the manifest's
+    receiver reads; a manifest without the key predates them: normal only."""
+    got = manifest.get("profiles")
+    return tuple(got) if isinstance(got, list) and got else ("normal",)
+
+
 def asr_out_frames(time_stride: int) -> str:
     """T_out of the ASR graph as a formula of its input frames T."""
     return f"(T - 1) // {int(time_stride)} + 1"

@@ -66,6 +66,14 @@ class Transmitter:
             from .inference import ModelBundle  # lazy: onnxruntime import is slow on a Pi
 
             bundle = ModelBundle.load(models_dir, threads=threads, roles=("tts",))
+        known = getattr(bundle, "profiles", None)
+        if known is not None and self.profile.name not in known:
+            # Receivers run the same export: speaking a rate its ASR never
+            # learnt would put undecodable audio on the air.
+            where = getattr(bundle, "models_dir", "these models")
+            raise profiles.ProfileError(
+                f"profile {self.profile.name}: the models in {where} decode {', '.join(known)} only; "
+                f"use models trained across the profiles (e.g. --models models/multirate) on every robot")
         self.bundle = bundle
         self.gl_iters = int(gl_iters)
         self.sample_rate = AUDIO.sample_rate

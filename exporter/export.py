@@ -636,6 +636,7 @@ def build_manifest_base(ck: dict, ckpt_path: Path, ckpt_sha: str, source: Path, 
         "frame": FRAME.to_dict(),
         "griffin_lim": griffin_lim_settings(),
         "models": {"tts": tts_cfg, "asr": asr_cfg},
+        "profiles": decodable_profiles(ck),
         "graphs": {},
         "checkpoint": {
             "file": ckpt_path.name,
@@ -652,6 +653,18 @@ def build_manifest_base(ck: dict, ckpt_path: Path, ckpt_sha: str, source: Path, 
         "exporter": {"exporter": EXPORTER, "opset": OPSET, "ir_version": IR_VERSION, "torch": torch.__version__, "onnx": onnx.__version__,
                      "onnxruntime": ort.__version__},
     }
+
+
+def decodable_profiles(ck: dict) -> list[str]:
+    """The speaking-rate profiles this receiver was trained to read: those
+    whose chip is among the frames per token of its fine-tune (``--fpt``;
+    a receiver fine-tuned without it knows the shipped chip only)."""
+    args = (ck.get("finetune") or {}).get("args") or {}
+    try:
+        fpts = {int(v) for v in str(args.get("fpt", AUDIO.frames_per_token)).split(",") if v.strip()}
+    except ValueError:
+        fpts = {AUDIO.frames_per_token}
+    return [name for name, p in PROFILES.items() if p.frames_per_token in fpts]
 
 
 # ----------------------------------------------------------------------------- main

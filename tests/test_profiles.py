@@ -1,0 +1,175 @@
+"""Speaking-rate profiles: the table, the framing cap, the TTS's length_scale
+and a receiver that decodes every profile without being told."""
+from __future__ import annotations
+
+import random
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edge_runtime import framing, profiles, vocab
+from edge_runtime.config import AUDIO, FRAME
+from edge_runtime.seqstate import SeqStore
+
+from helpers import feed_all, silence
+
+REPO = Path(__file__).resolve().parents[1]
+MULTIRATE = REPO / "models" / "multirate"       # the receiver trained across the profiles
+HAVE_MODELS = (REPO / "models" / "artoo.json").exists() and (MULTIRATE / "artoo.json").exists()
+needs_models = pytest.mark.skipif(not HAVE_MODELS, reason="models/ not exported")
+PAYLOAD = sorted(framing.PAYLOAD_IDS)
+
+
+def test_table():
+    fast, normal, robust = (profiles.get(n) for n in ("fast", "normal", "robust"))
+    assert profiles.get() is normal and profiles.get(None) is normal
+    assert [p.frames_per_token for p in (fast, normal, robust)] == [3, 6, 9]
+    assert normal.frames_per_token == AUDIO.frames_per_token     # normal is the shipped chip
+    assert normal.frame == FRAME and normal.max_segment_tokens == FRAME.max_segment_tokens
+    for p in (fast, normal, robust):
+        # the longest segment fits the model window at this chip
+        assert p.max_segment_tokens * p.frames_per_token <= FRAME.max_tts_frames
+    assert robust.max_segment_tokens < FRAME.max_segment_tokens
+    assert fast.frame.lead_s < FRAME.lead_s and fast.frame.tail_s < FRAME.tail_s
+
+
+def test_unknown_profile_names_the_nearest():
+    with pytest.raises(profiles.ProfileError, match="did you mean fast"):
+        profiles.get("fats")
+    with pytest.raises(profiles.ProfileError, match="profiles are: fast, normal, robust"):
+        profiles.get("ludicrous")
+
+
+@pytest.mark.parametrize("level", framing.LEVELS)
+def test_segments_respect_the_profile_cap(level):
+    rnd = random.Random(level)
+    cap = profiles.get("robust").max_segment_tokens
+    for n in (1, 5, 14, 40, 120):
+        ids = [rnd.choice(PAYLOAD) for _ in range(n)]
+        try:
+            segs = framing.encode_message(ids, 0, level=level, max_tokens=cap)
+        except framing.FrameError as e:     # the strong level leaves no room in a short segment
+            assert level == 3 and "leaves no payload" in str(e)
+            continue
+        assert all(len(s) <= cap for s in segs)
+        asm = framing.Reassembler()
+        got = [asm.add(framing.parse_segment(s), 0.0) for s in segs]
+        assert got[-1] is not None and list(got[-1].ids) == ids
+
+
+def test_a_cap_below_the_shortest_codeword_is_refused():
+    with pytest.raises(framing.FrameError, match="max_tokens"):
+        framing.encode_message([10, 11], 0, max_tokens=3)
+
+
+def test_asr_stride_two_halves_the_frame_time():
+    torch = pytest.importorskip("torch")
+    from exporter.models import ASR, ASRConfig
+
+    a4, a2 = ASR(ASRConfig(time_stride=4)).eval(), ASR(ASRConfig(time_stride=2)).eval()
+    a2.load_state_dict(a4.state_dict())          # same weights: a stride-4 checkpoint warm-starts it
+    with torch.no_grad():
+        for t in (1, 2, 7, 100, 301):
+            x = torch.rand(1, t, AUDIO.n_mels)
+            lens = torch.tensor([t])
+            assert a2(x).shape[1] == int(a2.out_lengths(lens)[0]) == (t - 1) // 2 + 1
+            assert a4(x).shape[1] == int(a4.out_lengths(lens)[0]) == (t - 1) // 4 + 1
+    with pytest.raises(ValueError, match="time_stride"):
+        ASR(ASRConfig(time_stride=3))
+
+
+def test_length_scale_scales_every_duration_in_torch():
+    torch = pytest.importorskip("torch")
+    from exporter.models import TTS
+
+    tts = TTS().eval()
+    log_dur = torch.log1p(torch.tensor([[5.6, 6.0, 6.4, 7.0, 1.0]]))
+    pad = torch.tensor([[False, False, False, False, True]])
+    base = tts.predict_durations(log_dur, pad)
+    assert base.tolist() == [[6, 6, 6, 7, 0]]
+    assert tts.predict_durations(log_dur, pad, 0.5).tolist() == [[3, 3, 3, 4, 0]]
+    assert tts.predict_durations(log_dur, pad, 1.5).tolist() == [[9, 9, 9, 10, 0]]
+
+
+@pytest.fixture(scope="module")
+def bundle():
+    from edge_runtime.inference import ModelBundle
+
+    return ModelBundle.load(str(MULTIRATE))
+
+
+@needs_models
+def test_models_declare_the_profiles_they_decode(bundle):
+    from edge_runtime import Transmitter
+    from edge_runtime.inference import ModelBundle
+
+    default = ModelBundle.load(str(REPO / "models"), roles=("tts",))
+    assert default.profiles == ("normal",) and bundle.profiles == ("fast", "normal", "robust")
+    assert default.manifest["models"]["asr"]["time_stride"] == 4
+    assert bundle.manifest["models"]["asr"]["time_stride"] == 2
+    Transmitter(bundle=default)                                  # normal: fine
+    with pytest.raises(profiles.ProfileError, match="decode normal only.*models/multirate"):
+        Transmitter(bundle=default, profile="fast")
+
+
+@needs_models
+def test_shipped_tts_speaks_each_profile(bundle):
+    ids = vocab.encode("<STOP> go 42")
+    d1 = bundle.tts(ids)[1]
+    for name in profiles.PROFILES:
+        p = profiles.get(name)
+        mel, d = bundle.tts(ids, p.length_scale)
+        assert d.tolist() == np.maximum(1, np.round(d1 * p.length_scale)).astype(int).tolist()
+        assert mel.shape == (int(d.sum()), AUDIO.n_mels)
+    with pytest.raises(ValueError, match="length_scale"):
+        bundle.tts(ids, 0.0)
+
+
+@needs_models
+def test_one_receiver_decodes_every_profile(bundle):
+    """Messages in all three profiles, one stream, a receiver told nothing."""
+    from edge_runtime import Receiver, Transmitter
+
+    texts = {"fast": "<GO> 66yx88b7", "normal": "<STOP> go left", "robust": "<GOTO> bay 3"}
+    parts, sent = [silence(0.5)], []
+    for k, (name, text) in enumerate(texts.items()):
+        tx = Transmitter(bundle=bundle, profile=name, sender=k + 1,
+                         seq_store=SeqStore(persist=False, start=0))
+        wav = tx.synthesize(text)
+        n_tok = sum(len(s) for s in tx.segments(tx.encode(text), seq=0))
+        # the token audio is the profile's chip long
+        assert len(wav) >= n_tok * tx.profile.frames_per_token * AUDIO.hop
+        parts += [wav, silence(1.0)]
+        sent.append((k + 1, text))
+    rx = Receiver(bundle=bundle)
+    got = [(m.sender, m.text) for m in feed_all(rx, np.concatenate(parts)) if m.valid]
+    assert got == sent
+
+
+@needs_models
+def test_artoo_tx_profile_flag(tmp_path, monkeypatch):
+    from edge_runtime import cli_tx
+    from edge_runtime.audio_io import load_wav
+
+    monkeypatch.setenv("ARTOO_STATE_DIR", str(tmp_path))
+    secs = {}
+    for name in profiles.PROFILES:
+        out = tmp_path / f"{name}.wav"
+        assert cli_tx.main(["--models", str(MULTIRATE), "--profile", name, "--out", str(out),
+                            "<GOTO> bay 3 go"]) == 0
+        secs[name] = len(load_wav(str(out))) / AUDIO.sample_rate
+    assert secs["fast"] < 0.7 * secs["normal"] < 0.7 * secs["robust"]
+
+
+@needs_models
+def test_artoo_tx_refuses_a_profile_its_models_cannot_decode(tmp_path):
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "edge_runtime.cli_tx", "--profile", "fast",
+                        "--out", str(tmp_path / "x.wav"), "go"], capture_output=True, text=True,
+                       cwd=str(REPO), env={"PATH": "/usr/bin:/bin", "ARTOO_STATE_DIR": str(tmp_path)})
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert "profile fast" in r.stderr and "decode normal only" in r.stderr
+    assert not (tmp_path / "x.wav").exists()
