@@ -32,6 +32,7 @@ import soundfile as sf
 
 from .audio_diagnosis import explain, native_stderr
 from .config import AUDIO
+from .errors import one_line
 
 log = logging.getLogger("artoo.audio")
 
@@ -62,10 +63,6 @@ PLAY_LEAD_S = 0.03
 
 class AudioIOError(Exception):
     """A user-facing audio file or device error; ``str(err)`` is meant to be printed."""
-
-
-def _one_line(msg: object) -> str:
-    return " ".join(str(msg).split())
 
 
 # ----------------------------------------------------------------------------------------
@@ -247,7 +244,7 @@ if hasattr(sf, "LibsndfileError"):
 
 def _sf_reason(err: BaseException) -> str:
     reason = getattr(err, "error_string", None) or str(err)
-    return _one_line(reason).rstrip(".")
+    return one_line(reason).rstrip(".")
 
 
 def downmix(x: np.ndarray) -> np.ndarray:
@@ -764,7 +761,7 @@ def open_input_stream(device: int | str | None, sample_rate: int = AUDIO.sample_
 def _cause(native: list[str], e: BaseException) -> str:
     """PortAudio's message, then the cause if it can be found."""
     why = explain(native, e)
-    return f"{_one_line(e)}; cause: {why}" if why else _one_line(e)
+    return f"{one_line(e)}; cause: {why}" if why else one_line(e)
 
 
 def refresh_devices() -> None:
@@ -778,7 +775,7 @@ def refresh_devices() -> None:
             sd._terminate()
             sd._initialize()
     except Exception as e:  # noqa: BLE001 - keep the old list; the open will say why
-        log.debug("PortAudio re-initialisation failed: %s", _one_line(e))
+        log.debug("PortAudio re-initialisation failed: %s", one_line(e))
 
 
 def _describe(dev: int | None, kind: str) -> str:
@@ -955,7 +952,7 @@ class Microphone:
                     if stream is not None:
                         _close_quietly(stream)
                     log.warning("cannot open the input device (%s); retrying in %.1f s",
-                                _one_line(e), backoff)
+                                one_line(e), backoff)
                     stop.wait(backoff)
                     backoff = min(backoff * 2.0, self.BACKOFF_MAX_S)
                     continue

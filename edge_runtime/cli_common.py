@@ -7,6 +7,7 @@ import logging
 import sys
 from typing import Any, Callable, Sequence
 
+from .errors import one_line
 from .audio_io import AudioIOError
 from .vocab import VocabError
 
@@ -18,10 +19,6 @@ EXIT_USAGE = 2
 
 class CliError(Exception):
     """Bad usage or bad input: printed as one line, exit status 2."""
-
-
-def one_line(msg: object) -> str:
-    return " ".join(str(msg).split())
 
 
 class ArgumentParser(argparse.ArgumentParser):

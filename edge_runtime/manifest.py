@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from .config import AUDIO, FRAME
+from .errors import one_line
 from .vocab import TOKENS, VOCAB_SIZE
 
 MANIFEST = "artoo.json"
@@ -60,7 +61,7 @@ class ModelError(Exception):
     unreadable, or disagreeing with this runtime). The message is one line."""
 
     def __init__(self, message: object):
-        super().__init__(" ".join(str(message).split()))
+        super().__init__(one_line(message))
 
 
 def io_names(role: str) -> tuple[list[str], list[str]]:

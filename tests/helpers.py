@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import shutil
 import subprocess
+import time
 
 import numpy as np
 
@@ -101,3 +102,13 @@ def loopback_status() -> str | None:
     if "loop_sink" not in names or "loop_monitor" not in names:
         return f"ALSA PCMs loop_sink/loop_monitor not listed by PortAudio: {names}"
     return None
+
+
+def wait_for(pred, timeout: float = 10.0) -> bool:
+    """Poll ``pred`` every 20 ms until it is true or ``timeout`` s pass."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return False

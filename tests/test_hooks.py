@@ -15,6 +15,8 @@ import pytest
 
 from edge_runtime import hooks
 
+from helpers import wait_for
+
 pytestmark = pytest.mark.skipif(os.name != "posix", reason="process groups, sh")
 
 
@@ -28,15 +30,6 @@ class Msg:
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
-
-
-def wait_for(pred, timeout=10.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 def alive(pid: int) -> bool:

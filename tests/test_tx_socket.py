@@ -19,6 +19,8 @@ import pytest
 from edge_runtime import cli_tx
 from edge_runtime.playlock import PlayLock
 
+from helpers import wait_for
+
 REPO = Path(__file__).resolve().parents[1]
 WRAPPER = REPO / "deploy" / "artoo-service.py"
 PLAY_S = 0.5
@@ -67,15 +69,6 @@ def fake_tx(tmp_path):
                ARTOO_CONFIG=str(tmp_path / "none.toml"))
     cmd = [sys.executable, str(WRAPPER), "tx", "--prefix", str(tmp_path)]
     return cmd, env, log
-
-
-def wait_for(pred, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 def events(log: Path) -> list[tuple[str, str, float]]:
