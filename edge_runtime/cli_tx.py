@@ -26,11 +26,12 @@ id ($ARTOO_STATE_DIR, else ~/.local/state/artoo), so sending the same text
 twice delivers it twice. FEC levels: 1 light (shortest), 2 default, 3 strong
 (about 2x the air time of the payload, for noise at -10 dB and long echoes).
 
-Speaking-rate profiles (--profile; every receiver decodes all of them):
-fast 30 ms chips and FEC 1, the most symbols a second, for near, quiet
-rooms; normal (default) 60 ms chips and FEC 2; robust 90 ms chips and FEC 2,
-more energy per token for far rooms, long echoes and loud noise. --fec
-overrides the profile's level.
+Speaking-rate profiles (--profile): fast 30 ms chips and FEC 1, the most
+symbols a second, for near, quiet rooms; normal (default) 60 ms chips and
+FEC 2; robust 90 ms chips and FEC 2. --fec overrides the profile's level.
+Receivers are told nothing, but their models must decode the profile: the
+default models decode normal only, models/multirate all three (use it on
+every robot); a profile the models cannot decode is refused (exit 2).
 
 Text rule: `<CMD>` tokens (e.g. <STOP>, <LEFT>) are matched case-insensitively,
 letters are case-folded, accents are stripped (é -> e), whitespace runs become
@@ -82,7 +83,7 @@ def build_parser() -> ArgumentParser:
                    help="destination robot id 0..62 (default: broadcast to all)")
     p.add_argument("--profile", choices=list(profiles.PROFILES), default=profiles.DEFAULT_PROFILE,
                    help="speaking rate: fast (30 ms chips), normal (60 ms, default) or robust "
-                        "(90 ms); receivers need no setting")
+                        "(90 ms); the models must decode it (models/multirate decodes all three)")
     p.add_argument("--fec", type=int, choices=framing.LEVELS, default=None,
                    help=f"error-correction level: 1 light, 2 default, 3 strong (default {framing.DEFAULT_LEVEL})")
     p.add_argument("--reliable", action="store_true",

@@ -3,9 +3,11 @@ offers normal / fast / fastest.
 
 A profile scales the TTS's token durations (``length_scale``, piper's
 convention: above 1 is slower) and picks the default FEC level. The receiver
-needs no setting: its ASR was trained across the whole duration range (20 ms
-CTC frames, so even the 30 ms chip gets 1.5 frames a token), and the framing
-carries nothing profile-specific.
+is told nothing and the framing carries nothing profile-specific, but an ASR
+reads only the chips it was trained on: the export says which profiles
+(``artoo.json`` "profiles"). The default models decode ``normal``;
+``models/multirate`` (20 ms CTC frames, so even the 30 ms chip gets 1.5
+frames a token) decodes all three.
 
 =======  =====  ===========  ======  =================================================
 profile  chip   length_scale  --fec  for

@@ -42,7 +42,8 @@ class Transmitter:
     see :func:`edge_runtime.inference.resolve_models_dir`).
 
     ``profile``: the speaking rate, ``"fast"``, ``"normal"`` (default) or
-    ``"robust"`` (:mod:`edge_runtime.profiles`); any receiver decodes all three.
+    ``"robust"`` (:mod:`edge_runtime.profiles`); only one the bundle declares
+    (``ModelBundle.profiles``), since receivers run the same export.
 
     Link layer (:mod:`edge_runtime.framing`): ``sender`` is this robot's id
     (0..63), ``fec`` the FEC level (1 light, 2 default, 3 strong; default:
