@@ -19,6 +19,10 @@ Protocol, per robot:
   duplicate (the first ACK may have been lost); the application sees it once.
   A receiver de-duplicates a retransmission by (sender, seq, payload)
   (:class:`framing.Reassembler`), so "acknowledged" implies "delivered".
+* **Matched ACKs.** A sender knows every symbol of the ACK it waits for, so
+  its receiver also accepts a detection that holds that one frame with a few
+  errors more than the FEC repairs (:mod:`edge_runtime.expect`; its own
+  false-match bound, 1.1e-8 per detection).
 * **Listen before talk** (802.11's DCF, in seconds instead of microseconds).
   The air is busy while this robot's receiver has a detection in progress
   (a chirp was found), or the short-term energy is ``busy_db`` over the noise
@@ -48,7 +52,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from . import framing, profiles
+from . import expect, framing, profiles
 from .config import AUDIO, FRAME
 from .preamble import ChirpSensor, message_offset
 
@@ -228,11 +232,14 @@ class LinkCore:
     gets through 50% of the time at level 1, 67% at 2, 77% at 3). ACKs are
     spoken at the normal profile whatever ``tx.profile`` is, so that a sender
     knows how long an ACK takes without knowing the receiver's profile.
+    ``match_acks``: while waiting, the receiver also looks for the exact ACK
+    frame expected (:mod:`edge_runtime.expect`): at -7.5 dB mixed noise an ACK
+    is then heard 87% of the time instead of 75%.
     """
 
     def __init__(self, tx: Any, rx: Any, *, ack: bool = True, retries: int = 3,
                  timing: LinkTiming = LinkTiming(), ack_fec: int = framing.DEFAULT_LEVEL,
-                 seed: int | None = None) -> None:
+                 seed: int | None = None, match_acks: bool = True) -> None:
         if rx.my_id is None or int(rx.my_id) != int(tx.sender):
             raise ValueError(f"the receiver's my_id ({rx.my_id}) must be the transmitter's "
                              f"sender id ({tx.sender})")
@@ -244,6 +251,7 @@ class LinkCore:
         self.retries = int(retries)
         self.t = timing
         self.ack_fec = int(ack_fec)
+        self.match_acks = bool(match_acks)
         self.rng = np.random.default_rng(seed)
         self.sense = CarrierSense()
         self.chirps = ChirpSensor()
@@ -403,6 +411,12 @@ class LinkCore:
         end = tr.end_s
         if out.reliable:
             out.ack_deadline_s = end + self.ack_timeout_s
+            if out.tries == 1 and self.match_acks and hasattr(self.rx, "expect"):
+                # we know the ACK's every symbol: let the receiver look for it
+                key = self.tx.key
+                self.rx.expect(("ack", id(out)), expect.expected_ack(
+                    out.report().seq, sender=int(out.to), dest=self.my_id, level=self.ack_fec,
+                    tag_fn=key.tag if key is not None else None, profile=ACK_PROFILE))
         else:
             out.ack_deadline_s = end
         # post-backoff: the next frame of ours waits its turn behind others
@@ -429,6 +443,8 @@ class LinkCore:
             self._draw_backoff(head.tries)
 
     def _finish(self, out: Outgoing, state: str, now: float) -> None:
+        if hasattr(self.rx, "unexpect"):
+            self.rx.unexpect(("ack", id(out)))
         out.state = state
         out.done_s = now
         out.done.set()

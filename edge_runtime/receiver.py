@@ -51,6 +51,7 @@ import numpy as np
 from . import align, framing, vocab
 from .auth import Key, ReplayGuard
 from .config import AUDIO, FRAME
+from .expect import Expected, match as match_expected
 from .mel import logmel, normalize_rms
 from .preamble import DEFAULT_BLOCK, DEFAULT_THRESHOLD, MIN_SPACING_S, PreambleScanner, chirp
 
@@ -256,7 +257,8 @@ class Receiver:
         self.reassembler = framing.Reassembler(dedupe_s=dedupe_s, retry_s=retry_s)
         self.stats = dict(detections=0, decodes=0, segments=0, valid=0, invalid=0,
                           recovered=0, corrected=0, not_for_us=0, refused=0, duplicates=0,
-                          acks=0, own=0, combined=0, overflows=0, skipped_samples=0, late=0)
+                          acks=0, own=0, combined=0, matched=0, overflows=0, skipped_samples=0,
+                          late=0)
         self._buf = np.zeros(0, np.float32)
         self._buf_start = 0            # absolute index of self._buf[0]
         self._end = 0                  # absolute index just past the last sample
@@ -272,8 +274,20 @@ class Receiver:
         self._failed: deque[tuple[int, _Attempt]] = deque(maxlen=4)
         self.combine_s = float(combine_s)
         self._seg_info: OrderedDict[tuple[int, int], dict[int, _SegInfo]] = OrderedDict()
+        self._expected: dict[Any, Expected] = {}
 
     # ------------------------------------------------------------------ public
+    def expect(self, key: Any, frame: Expected) -> None:
+        """Watch for ``frame`` (an :class:`edge_runtime.expect.Expected`, e.g.
+        the ACK a link waits for): a detection that fails its checks is also
+        matched against it (:func:`edge_runtime.expect.match`) and, if it
+        matches, reported as that frame. ``key`` names it for :meth:`unexpect`."""
+        self._expected[key] = frame
+
+    def unexpect(self, key: Any) -> None:
+        """Stop watching for the frame registered under ``key`` (no error if none)."""
+        self._expected.pop(key, None)
+
     @property
     def time_s(self) -> float:
         """Stream time (seconds) of the end of the audio fed so far."""
@@ -494,6 +508,8 @@ class Receiver:
             return _Attempt([], [], None, p.token_start, n)
         p.tried.add(self._key(n))
         att = self._decode(p, n)
+        if att.segment is None and self._expected and att.logp is not None:
+            att = self._match(p, att)
         p.attempts.append(att)
         if p.best is None or att.score > p.best.score:
             p.best = att
@@ -527,6 +543,25 @@ class Receiver:
             return empty
         lp = align.log_softmax(lp)   # a no-op for the bundle's log-probs; stand-ins may return logits
         return self._read(p, lp, lp.argmax(axis=1), n_real, n, shift)
+
+    def _match(self, p: _Pending, att: _Attempt) -> _Attempt:
+        """``att`` as the expected frame it matches, if any (module expect)."""
+        assert att.logp is not None
+        frame_len = att.n_real / att.logp.shape[0]
+        for exp in self._expected.values():
+            al = match_expected(att.logp, exp, frame_len)
+            if al is None:
+                continue
+            seg = framing.decode_word(exp.tokens[1:-1].tolist(), exp.level)
+            if seg is None:        # not a codeword at that level: a caller's mistake
+                log.warning("expected frame %s is not a level-%d codeword", exp.tokens.tolist(), exp.level)
+                continue
+            self.stats["matched"] += 1
+            end = p.token_start + att.shift + int(round((int(al.frames[-1]) + 1) * frame_len))
+            log.debug("detection at %.2f s matched an expected frame", p.chirp_start / SR)
+            return _Attempt(exp.tokens.tolist(), [float(v) for v in al.posterior], seg, end,
+                            att.length, logp=att.logp, n_real=att.n_real, shift=att.shift)
+        return att
 
     def _final(self, p: _Pending) -> _Attempt | None:
         """Last chance for a detection none of whose greedy decodes passed: the
