@@ -2,7 +2,8 @@
 
 Waveform domain (numpy/scipy, used for training, evaluation and the recorded
 test streams): gain, white/pink/brown noise at an SNR, parametric EQ,
-exponential-decay reverb, hard/soft clipping and sample-rate drift.
+exponential-decay reverb, image-source shoebox rooms (pyroomacoustics), a
+small speaker's band, hard/soft clipping and sample-rate drift.
 
 SNR everywhere is *active-signal power over noise power* in the 16 kHz
 stream: signal power is measured over the frames where the clean signal is
@@ -15,6 +16,7 @@ masks, temporal blur and a small circular shift.
 from __future__ import annotations
 
 from dataclasses import dataclass
+import sys
 
 import numpy as np
 from scipy import signal
@@ -252,6 +254,8 @@ class ChannelParams:
     drift: float = 0.0
     snr_db: float | None = None
     noise_kind: str = "white"
+    rir: np.ndarray | None = None  # a precomputed response (shoebox_bank) instead of rt60's
+    speaker: bool = False          # small_speaker band first
 
 
 def sample_channel(rng: np.random.Generator, snr_range: tuple[float, float] = (-5.0, 30.0), p_clean: float = 0.05) -> ChannelParams:
@@ -293,17 +297,56 @@ def sample_harsh_channel(rng: np.random.Generator) -> ChannelParams:
     return p
 
 
+def shoebox_bank(n: int, seed: int, rt60: tuple[float, float] = (0.2, 1.5),
+                 distance_m: tuple[float, float] = (0.5, 5.0), progress: bool = False) -> list[np.ndarray]:
+    """n shoebox_rir responses, RT60 log-uniform and distance uniform in the
+    ranges, drawn once: the image-source method takes ~0.3 s a response, too
+    slow for every training item."""
+    rng = np.random.default_rng([seed, 31])
+    out = []
+    for i in range(n):
+        rt = float(np.exp(rng.uniform(np.log(rt60[0]), np.log(rt60[1]))))
+        out.append(shoebox_rir(rt, float(rng.uniform(*distance_m)), rng))
+        if progress and (i + 1) % 50 == 0:
+            print(f"\r[rooms] {i + 1}/{n}", end="", file=sys.stderr, flush=True)
+    if progress:
+        print(file=sys.stderr)
+    return out
+
+
+def sample_room_channel(rng: np.random.Generator, bank: list[np.ndarray]) -> ChannelParams:
+    """Where robots live: a robot's small speaker (70%), an image-source room
+    from ``bank`` (90%), a microphone's EQ, drift, and textures or coloured
+    noise at -10..15 dB (a quarter of the items below -3 dB, for the robust
+    rows). No measured data is used here."""
+    p = ChannelParams(gain_db=float(rng.uniform(-12, 6)), speaker=bool(rng.random() < 0.7))
+    if rng.random() < 0.5:
+        p.eq = [(float(np.exp(rng.uniform(np.log(150), np.log(5000)))), float(rng.uniform(-8, 8)),
+                 float(rng.uniform(0.5, 2.5))) for _ in range(int(rng.integers(1, 3)))]
+    if bank and rng.random() < 0.9:
+        p.rir = bank[int(rng.integers(len(bank)))]
+    if rng.random() < 0.4:
+        p.drift = float(rng.uniform(-0.02, 0.02))
+    p.snr_db = float(rng.uniform(-10, -3)) if rng.random() < 0.25 else float(rng.uniform(-3, 15))
+    p.noise_kind = str(rng.choice(TEXTURE_KINDS)) if rng.random() < 0.5 else str(rng.choice(["white", "pink", "brown", "mixed"]))
+    return p
+
+
 def apply_channel(x: np.ndarray, p: ChannelParams, rng: np.random.Generator) -> np.ndarray:
     """Speaker (EQ, clipping) -> room (reverb) -> clock (drift) -> ambient noise -> mic gain.
     The input is assumed peak-normalised (the transmitter plays at 0.9 peak)."""
     clean_ref = active_power(x)
     y = np.asarray(x, np.float32)
+    if p.speaker:
+        y = small_speaker(y)
     for f0, g, q in p.eq or []:
         y = peaking_eq(y, f0, g, q)
     if p.clip:
         kind, v = p.clip
         y = hard_clip(y, v) if kind == "hard" else soft_clip(y, v)
-    if p.rt60:
+    if p.rir is not None:
+        y = convolve(y, p.rir)
+    elif p.rt60:
         rir = room_rir(p.rt60, p.drr_db, rng) if p.room else exp_rir(p.rt60, drr_db=p.drr_db, rng=rng)
         y = convolve(y, rir)
     y = drift(y, p.drift)

@@ -11,7 +11,9 @@ Griffin-Lim (AUDIO.gl_iters, as the transmitter plays it), cached once for
 ``--cache`` training messages, then every step a fresh channel draw, half from
 the co-training channel (channel.sample_channel) and half from
 channel.sample_harsh_channel (room_rir up to RT60 2.5 s, synthetic noise
-textures), cut and normalised as the receiver does (data.receive_window).
+textures), and with ``--p-room`` from channel.sample_room_channel
+(image-source shoeboxes 0.5-5 m, a small speaker, noise down to -10 dB),
+cut and normalised as the receiver does (data.receive_window).
 
 Writes OUT/last.pt every --ckpt-every steps (resumable with --resume) and
 OUT/best.pt (the lowest mean validation CER, checked every --val-every steps on
@@ -102,11 +104,13 @@ def doubled_payloads(n: int, seed: int) -> list[list[int]]:
     return out
 
 
-def draw_channel(rng: np.random.Generator, kind: str) -> ch.ChannelParams:
+def draw_channel(rng: np.random.Generator, kind: str, rooms: list[np.ndarray] | None = None) -> ch.ChannelParams:
     if kind in ("train", "random_ids", "doubled"):
         return ch.sample_channel(rng)
     if kind == "harsh":
         return ch.sample_harsh_channel(rng)
+    if kind == "room":
+        return ch.sample_room_channel(rng, rooms or [])
     if kind.startswith("rt60_"):
         return ch.ChannelParams(rt60=float(kind[5:-1]), drr_db=0.0, room=True, snr_db=15.0, noise_kind="mixed")
     raise ValueError(kind)
@@ -115,8 +119,10 @@ def draw_channel(rng: np.random.Generator, kind: str) -> ch.ChannelParams:
 class Batches(torch.utils.data.IterableDataset):
     """Endless batches of (channel(cached audio) -> receiver mel, tokens)."""
 
-    def __init__(self, cache: list, batch: int, seed: int, p_harsh: float):
+    def __init__(self, cache: list, batch: int, seed: int, p_harsh: float,
+                 p_room: float = 0.0, rooms: list[np.ndarray] | None = None):
         self.cache, self.batch, self.seed, self.p_harsh = cache, batch, seed, p_harsh
+        self.p_room, self.rooms = p_room, rooms or []
 
     def __iter__(self):
         torch.set_num_threads(1)
@@ -127,8 +133,9 @@ class Batches(torch.utils.data.IterableDataset):
             mels, toks = [], []
             for i in pick:
                 seq, wav = self.cache[int(i)]
-                kind = "harsh" if rng.random() < self.p_harsh else "train"
-                mels.append(receive_window(wav, draw_channel(rng, kind), rng))
+                u = rng.random()
+                kind = "room" if u < self.p_room else "harsh" if u < self.p_room + self.p_harsh else "train"
+                mels.append(receive_window(wav, draw_channel(rng, kind, self.rooms), rng))
                 toks.append(np.array(seq, np.int64))
             mel, mel_len = pad_stack(mels)
             tok, tok_len = pad_stack(toks, vocab.PAD)
@@ -136,16 +143,19 @@ class Batches(torch.utils.data.IterableDataset):
 
 
 def validation_set(cache: list, random_cache: list, doubled_cache: list, seed: int = 11,
-                   rate_caches: dict | None = None) -> dict[str, list[tuple[list[int], np.ndarray]]]:
+                   rate_caches: dict | None = None,
+                   rooms: list[np.ndarray] | None = None) -> dict[str, list[tuple[list[int], np.ndarray]]]:
     """Fixed channel draws: the same mels every validation. "random_ids" is the
     co-training channel on uniformly random payloads, "doubled" on
     doubled_payloads; ``rate_caches`` adds the
-    RATE_CHANNELS sets (name -> cache spoken at that rate)."""
+    RATE_CHANNELS sets (name -> cache spoken at that rate), ``rooms`` a
+    "room" set (sample_room_channel over these responses, none of them
+    the training bank's)."""
     out = {}
-    for kind in VAL_CHANNELS:
+    for kind in VAL_CHANNELS + (("room",) if rooms else ()):
         rng = np.random.default_rng([seed, len(kind)])
         items = {"random_ids": random_cache, "doubled": doubled_cache}.get(kind, cache)
-        out[kind] = [(seq, receive_window(wav, draw_channel(rng, kind), rng)) for seq, wav in items]
+        out[kind] = [(seq, receive_window(wav, draw_channel(rng, kind, rooms), rng)) for seq, wav in items]
     for name, items in (rate_caches or {}).items():
         rng = np.random.default_rng([seed, len(name), 5])
         kind = RATE_CHANNELS[name][1]
@@ -177,6 +187,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=3e-4, help="AdamW peak lr (cosine to 0, 100 warm-up steps)")
     p.add_argument("--p-harsh", type=float, default=0.5, help="fraction of items from the harsh channel")
+    p.add_argument("--p-room", type=float, default=0.0,
+                   help="fraction of items from the room channel (channel.sample_room_channel: "
+                        "image-source shoeboxes, small speaker, -10..15 dB); adds a 'room' validation set")
+    p.add_argument("--rooms", type=int, default=300, help="image-source responses drawn once for --p-room")
     p.add_argument("--cache", type=int, default=2000, help="training messages whose audio is cached")
     p.add_argument("--random-frac", type=float, default=0.4,
                    help="fraction of the cached messages that are uniformly random payloads (random_payloads)")
@@ -253,6 +267,10 @@ def main(argv: list[str] | None = None) -> int:
     payloads = (corpus["train"][: a.cache - n_random - n_doubled] + random_payloads(n_random, a.seed)
                 + doubled_payloads(n_doubled, a.seed))
     cache = token_audio_cache(tts, payloads, a.seed, not a.quiet, fpts)
+    rooms = val_rooms = None
+    if a.p_room > 0:
+        rooms = ch.shoebox_bank(a.rooms, a.seed, progress=not a.quiet)
+        val_rooms = ch.shoebox_bank(16, a.seed + 500)
     rates = {}
     if len(fpts) > 1:
         rates = {name: token_audio_cache(tts, corpus["val"][: a.val_size], a.seed + 3 + k, False, (f,))
@@ -260,8 +278,8 @@ def main(argv: list[str] | None = None) -> int:
     vset = validation_set(token_audio_cache(tts, corpus["val"][: a.val_size], a.seed + 1, False),
                           token_audio_cache(tts, random_payloads(a.val_size, a.seed + 1000), a.seed + 2, False),
                           token_audio_cache(tts, doubled_payloads(a.val_size, a.seed + 1000), a.seed + 5, False),
-                          rate_caches=rates)
-    data = Batches(cache, a.batch_size, a.seed + step, a.p_harsh)
+                          rate_caches=rates, rooms=val_rooms)
+    data = Batches(cache, a.batch_size, a.seed + step, a.p_harsh, a.p_room, rooms)
     it = iter(torch.utils.data.DataLoader(data, batch_size=None, num_workers=a.workers,
                                           persistent_workers=a.workers > 0) if a.workers else data)
     metrics = (a.out / "metrics.jsonl").open("a")

@@ -143,3 +143,31 @@ def test_finetune_asr_across_rates_and_strides(tmp_path):
     for p in doubled_payloads(20, 0):
         assert 2 <= len(p) <= 40 and any(a == b for a, b in zip(p, p[1:]))
     assert fitting_fpt(48, 9) == 6 and fitting_fpt(20, 9) == 9
+
+
+def test_room_channel_uses_its_bank(tmp_path):
+    """The room channel draws image-source responses from a bank computed
+    once (shoebox_bank), passes the small-speaker band, and reaches -10 dB;
+    artoo-finetune-asr --p-room adds a 'room' validation set."""
+    from pathlib import Path
+
+    from exporter import channel as ch
+    from exporter.finetune_asr import main
+
+    bank = ch.shoebox_bank(3, seed=5)
+    assert len(bank) == 3 and all(h.dtype == np.float32 and abs(h).max() == pytest.approx(1.0) for h in bank)
+    rng = np.random.default_rng(1)
+    ps = [ch.sample_room_channel(rng, bank) for _ in range(200)]
+    assert all(p.rir is None or any(p.rir is h for h in bank) for p in ps)
+    assert sum(p.rir is not None for p in ps) > 150 and sum(p.speaker for p in ps) > 100
+    assert min(p.snr_db for p in ps) < -8 and max(p.snr_db for p in ps) > 10
+    x = np.sin(np.arange(8000) * 2 * np.pi * 100 / 16000).astype(np.float32) * 0.5
+    quiet = ch.apply_channel(x, ch.ChannelParams(speaker=True), rng)
+    assert np.sqrt(np.mean(quiet**2)) < 0.05 * np.sqrt(np.mean(x**2))   # 100 Hz: below the small speaker
+    ckpt = str(Path(__file__).resolve().parents[1] / "models" / "artoo.pt")
+    args = ["--checkpoint", ckpt, "--steps", "1", "--batch-size", "2", "--cache", "4", "--val-size", "2",
+            "--val-every", "1", "--workers", "0", "--quiet", "--out", str(tmp_path),
+            "--p-room", "0.5", "--rooms", "2"]
+    assert main(args) == 0
+    val = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()][-1]["val"]
+    assert "room" in val
