@@ -180,15 +180,24 @@ def simulate(robots: list[Robot], air: Air, max_s: float, progress: bool = True)
     return t / SR
 
 
-def collisions(air: Air) -> tuple[int, int]:
+def collisions(air: Air) -> tuple[int, int, dict[str, int]]:
+    """(transmissions audible while another robot's was, all transmissions,
+    overlapping pairs by kind and by how far apart they started: 'same slot'
+    under 0.1 s, a slot length, else 'late': one robot started into a frame
+    it had not sensed)."""
     txs = [o for o in air.on_air if not o.aborted]
     hit = 0
+    kinds: Counter = Counter()
     for i, o in enumerate(txs):
         a0, a1 = o.audible
-        if any(p is not o and p.robot != o.robot and p.audible[0] < a1 and a0 < p.audible[1]
-               for p in txs):
-            hit += 1
-    return hit, len(txs)
+        others = [p for p in txs if p is not o and p.robot != o.robot
+                  and p.audible[0] < a1 and a0 < p.audible[1]]
+        hit += bool(others)
+        for p in others:
+            if p.start > o.start or (p.start == o.start and id(p) > id(o)):
+                gap = (p.start - o.start) / SR
+                kinds[f"{o.kind}-{p.kind} {'same slot' if gap < 0.1 else 'late'}"] += 1
+    return hit, len(txs), dict(sorted(kinds.items()))
 
 
 def score(robots: list[Robot], air: Air, sim_s: float) -> dict:
@@ -227,7 +236,17 @@ def score(robots: list[Robot], air: Air, sim_s: float) -> dict:
                               if o.state == "acknowledged")
     delivered_first = sum(was_delivered(r.id, o) for r in robots for o in r.sent)
     lat = np.array([o.latency_s for o in acked], float)
-    coll, ntx = collisions(air)
+    coll, ntx, coll_kinds = collisions(air)
+    link_stats: Counter = Counter()
+    for r in robots:
+        link_stats.update(r.core.stats)
+    # where the unacknowledged ones went: by segment count, delivered or not
+    missed: Counter = Counter()
+    for r in robots:
+        for o in r.sent:
+            if o.reliable and o.state != "acknowledged":
+                n_seg = len(framing.frame_message(o.ids, 0).segments)
+                missed[f"{n_seg} seg, {'delivered' if was_delivered(r.id, o) else 'lost'}"] += 1
     tries = Counter(o.tries for o in acked)
     return dict(
         messages=len(outs), acknowledged=len(acked), delivered=delivered_first,
@@ -239,6 +258,8 @@ def score(robots: list[Robot], air: Air, sim_s: float) -> dict:
         tries_histogram={int(k): int(v) for k, v in sorted(tries.items())},
         failed=sum(o.state == "failed" for o in outs),
         transmissions=ntx, collisions=coll, collision_rate=coll / max(1, ntx),
+        collision_pairs=coll_kinds, link_stats=dict(link_stats),
+        unacknowledged=dict(sorted(missed.items())),
         aborted=sum(r.core.stats["aborted"] for r in robots),
         data_tx=sum(r.core.stats["data_tx"] for r in robots),
         ack_tx=sum(r.core.stats["ack_tx"] for r in robots),
@@ -308,6 +329,11 @@ def format_result(r: dict) -> str:
     lines.append(f"transmissions {r['transmissions']} (data {r['data_tx']}, ACK {r['ack_tx']}), "
                  f"collisions {r['collisions']} ({r['collision_rate']:.1%}), yielded {r['aborted']}; "
                  f"{r['sim_air_s']:.0f} s of air")
+    if r.get("unacknowledged"):
+        lines.append("not acknowledged: " + ", ".join(f"{k} {v}" for k, v in r["unacknowledged"].items()))
+    if r.get("collision_pairs"):
+        lines.append("overlapping pairs (first-second, start gap): " + ", ".join(
+            f"{k} {v}" for k, v in r["collision_pairs"].items()))
     return "\n".join(lines)
 
 

@@ -279,7 +279,7 @@ class LinkCore:
         self._backoff: int | None = None   # slots left; None: none drawn
         self._slot_clock = 0.0             # idle time accumulated towards the next slot
         self.stats = dict(data_tx=0, ack_tx=0, retries=0, acknowledged=0, failed=0,
-                          aborted=0, delivered=0, acks_heard=0)
+                          aborted=0, delivered=0, acks_heard=0, acks_stale=0)
 
     # ------------------------------------------------------------------ clock
     @property
@@ -330,6 +330,7 @@ class LinkCore:
         idle = 0.0 if self._busy else now - self._idle_since
         while self.acks and self.acks[0].due_s < now:
             job = self.acks.popleft()
+            self.stats["acks_stale"] += 1
             log.debug("ACK to %d for seq %d dropped (stale)", job.to, job.seq)
         if self.acks and self._busy and not self.acks[0].deferred:
             # someone else has the air: when it frees, other robots may owe
