@@ -68,7 +68,11 @@ prefix of each) sums to 6.0e-7 wrong-valid segments per detection, under the
 checks (header digit ranges: 1/8; speakable parity; dest filter) that reject
 most of the remaining words. A segmented message additionally needs its
 CRC-16 (2^-16) over the reassembled message; an authenticated one its tag
-(2^-36 against forgery). ``tests/test_framing.py`` checks the formula against
+(2^-36 against forgery). A robot waiting for an ACK also matches the one
+ACK frame it expects (:mod:`edge_runtime.expect`), which adds at most
+``expect.false_match_bound(9)`` = 1.1e-8 per detection while it waits (7 of
+9 check symbols, each taken to coincide with probability 1/32).
+``tests/test_framing.py`` checks the formula against
 a Monte-Carlo run at a reduced check count, and ``benchmarks/false_accept.py``
 measures garbage windows through the TTS, Griffin-Lim and the real receiver.
 """
