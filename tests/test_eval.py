@@ -13,7 +13,8 @@ pytest.importorskip("matplotlib")
 
 from edge_runtime import vocab  # noqa: E402
 from exporter import channel as ch  # noqa: E402
-from exporter import evaluate as ev  # noqa: E402
+from exporter.eval import channels, cli, conditions, messages, registry  # noqa: E402
+from exporter.eval.table import Row, Table, cell_number  # noqa: E402
 
 
 def _random_checkpoint(path, seed):
@@ -30,7 +31,7 @@ def tiny_run(tmp_path_factory):
     ck = _random_checkpoint(d / "random.pt", 1)
     det = _random_checkpoint(d / "detached.pt", 2)
     out = d / "out"
-    rc = ev.main(["--quick", "--n", "2", "--systems", "artoo,ggwave", "--lengths", "5,60",
+    rc = cli.main(["--quick", "--n", "2", "--systems", "artoo,ggwave", "--lengths", "5,60",
                   "--checkpoint", str(ck), "--detached", str(det), "--out", str(out),
                   "--threads", "1", "--no-progress"])
     assert rc == 0
@@ -86,8 +87,8 @@ def test_bold_only_where_artoo_wins(tiny_run):
         for r in t["rows"]:
             for c, b in enumerate(r["bold"]):
                 direction = t["better"][c]
-                v = ev._num(r["texts"][c])
-                pv = [ev._num(p["texts"][c]) for p in peers]
+                v = cell_number(r["texts"][c])
+                pv = [cell_number(p["texts"][c]) for p in peers]
                 pv = [x for x in pv if x is not None]
                 expect = (r["role"] == "ours" and direction is not None and v is not None and bool(pv)
                           and all((v < x) if direction == "low" else (v > x) for x in pv))
@@ -105,7 +106,7 @@ def test_bold_only_where_artoo_wins(tiny_run):
 def test_unavailable_system_is_reported(tmp_path):
     ck = _random_checkpoint(tmp_path / "r.pt", 3)
     out = tmp_path / "o"
-    rc = ev.main(["--quick", "--n", "1", "--systems", "artoo_ps_wav,ps_detached", "--experiments", "1,5",
+    rc = cli.main(["--quick", "--n", "1", "--systems", "artoo_ps_wav,ps_detached", "--experiments", "1,5",
                   "--checkpoint", str(ck), "--detached", str(tmp_path / "missing.pt"), "--out", str(out),
                   "--threads", "1", "--no-progress"])
     assert rc == 0
@@ -117,11 +118,11 @@ def test_unavailable_system_is_reported(tmp_path):
 
 
 def test_rules_on_a_synthetic_table():
-    rows = [ev.Row("Artoo co-trained (TTS_WAV)", "ours", "a", [1.0, 9.0], ["1.0", "9.0"]),
-            ev.Row("Artoo untrained (TTS_WAV)", "ablation", "u", [0.0, 0.0], ["0.0", "0.0"]),
-            ev.Row("GGWave (normal)", "peer", "g", [2.0, 3.0], ["2.0", "3.0"]),
-            ev.Row("GGWave", "paper", "", [None, None], ["0.1", "0.1"])]
-    t = ev.Table("x", "T", "SNR", ["0", "5"], ["low", "low"], rows)
+    rows = [Row("Artoo co-trained (TTS_WAV)", "ours", "a", [1.0, 9.0], ["1.0", "9.0"]),
+            Row("Artoo untrained (TTS_WAV)", "ablation", "u", [0.0, 0.0], ["0.0", "0.0"]),
+            Row("GGWave (normal)", "peer", "g", [2.0, 3.0], ["2.0", "3.0"]),
+            Row("GGWave", "paper", "", [None, None], ["0.1", "0.1"])]
+    t = Table("x", "T", "SNR", ["0", "5"], ["low", "low"], rows)
     losses = t.apply_rules()
     assert rows[0].bold == [True, False]
     assert rows[1].bold == [False, False] and rows[2].bold == [False, False] and rows[3].bold == [False, False]
@@ -129,20 +130,20 @@ def test_rules_on_a_synthetic_table():
     md = t.markdown()
     assert "**1.0**" in md and "**9.0**" not in md and "Where a peer beats us" in md
     # Ties are neither a win nor a loss.
-    rows = [ev.Row("Artoo co-trained (PS_WAV)", "ours", "a", [0.0], ["0.0"]), ev.Row("GGWave (fast)", "peer", "g", [0.0], ["0.0"])]
-    t = ev.Table("y", "T", "S", ["clean"], ["low"], rows)
+    rows = [Row("Artoo co-trained (PS_WAV)", "ours", "a", [0.0], ["0.0"]), Row("GGWave (fast)", "peer", "g", [0.0], ["0.0"])]
+    t = Table("y", "T", "S", ["clean"], ["low"], rows)
     assert t.apply_rules() == [] and rows[0].bold == [False]
 
 
 def test_length_messages_are_exact_and_round_trip():
-    pool = ev.message_set(200, 0)
+    pool = messages.message_set(200, 0)
     for length in (5, 10, 60, 500):
         for j in range(3):
-            ids = ev.length_message(pool, length, j, 0)
+            ids = messages.length_message(pool, length, j, 0)
             assert len(vocab.decode(ids)) == length
             assert vocab.encode(vocab.decode(ids)) == ids
-    assert ev.length_message(pool, 60, 0, 0) == ev.length_message(pool, 60, 0, 0)
-    assert ev.message_set(5, 0) == ev.message_set(20, 0)[:5]
+    assert messages.length_message(pool, 60, 0, 0) == messages.length_message(pool, 60, 0, 0)
+    assert messages.message_set(5, 0) == messages.message_set(20, 0)[:5]
 
 
 @pytest.mark.parametrize("kind", ["white", "pink", "brown", "mixed"])
@@ -154,23 +155,23 @@ def test_tts_mel_noise_matches_waveform_snr(kind):
 
     x = normalize_rms(synthesize(vocab.encode("<GOTO> bay 3, then <STOP>")))
     m = logmel(x)
-    cond = ev.Cond("t", "t", -15.0, kind)
-    y_mel = np.expm1(ev.mel_channel(cond, m, np.random.default_rng(0), 0).astype(np.float64)).sum(1).mean()
+    cond = conditions.Cond("t", "t", -15.0, kind)
+    y_mel = np.expm1(channels.mel_channel(cond, m, np.random.default_rng(0), 0).astype(np.float64)).sum(1).mean()
     y_wav = ch.add_noise(x, -15.0, kind, np.random.default_rng(0))
     ref = np.expm1(logmel(y_wav).astype(np.float64)).sum(1).mean()
     assert abs(10 * np.log10(y_mel / ref)) < 0.5
-    assert np.array_equal(ev.mel_channel(ev.Cond("clean", "clean"), m, np.random.default_rng(0), 0), m)
+    assert np.array_equal(channels.mel_channel(conditions.Cond("clean", "clean"), m, np.random.default_rng(0), 0), m)
 
 
 def test_parse_systems_groups():
-    assert ev.parse_systems("ggwave") == ["ggwave_normal", "ggwave_fast", "ggwave_fastest"]
-    assert set(ev.parse_systems("all")) == set(ev.SYSTEMS)
+    assert registry.parse_systems("ggwave") == ["ggwave_normal", "ggwave_fast", "ggwave_fastest"]
+    assert set(registry.parse_systems("all")) == set(registry.SYSTEMS)
     with pytest.raises(SystemExit):
-        ev.parse_systems("nope")
+        registry.parse_systems("nope")
 
 
 def test_num_parses_cells():
-    assert ev._num("**3.1**".strip("*")) == 3.1
-    assert ev._num("72%") == 72.0 and ev._num("12.5 ms") == 12.5 and ev._num("2.10 M") == 2.1
-    assert ev._num("n/a") is None and ev._num("---") is None and ev._num("n/r") is None
-    assert re.match(r"^\d", "0 (no model)") and ev._num("0 (no model)") == 0.0
+    assert cell_number("**3.1**".strip("*")) == 3.1
+    assert cell_number("72%") == 72.0 and cell_number("12.5 ms") == 12.5 and cell_number("2.10 M") == 2.1
+    assert cell_number("n/a") is None and cell_number("---") is None and cell_number("n/r") is None
+    assert re.match(r"^\d", "0 (no model)") and cell_number("0 (no model)") == 0.0

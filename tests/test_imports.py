@@ -121,8 +121,9 @@ def in_area(comp: list[str], area: str) -> bool:
 
 
 # exporter/baselines is its own area (its __init__ and the link modules once
-# imported each other; they now share exporter/baselines/common.py).
-AREAS = ("edge_runtime", "exporter", "exporter.baselines", "benchmarks")
+# imported each other; they now share exporter/baselines/common.py), and so is
+# the evaluator exporter/eval (one module per concern, split out of one file).
+AREAS = ("edge_runtime", "exporter", "exporter.baselines", "exporter.eval", "benchmarks")
 
 
 @pytest.fixture(scope="module")
@@ -134,6 +135,7 @@ def graph() -> dict[str, set[str]]:
     "edge_runtime",
     "exporter",
     "exporter.baselines",
+    "exporter.eval",
     "benchmarks",
 ])
 def test_no_import_cycles(graph, area):

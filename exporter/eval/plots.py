@@ -1,6 +1,6 @@
 """PNG plots for artoo-eval (matplotlib, Agg backend).
 
-Each function takes the ``results`` dict of :mod:`exporter.evaluate` and writes
+Each function takes the ``results`` dict of :func:`exporter.eval.runner.collect` and writes
 one figure; :func:`make_all` returns ``[(title, path relative to out/..)]``.
 File names start with the experiment key (``e1_``, ``e4_``, ...), which the
 report uses to put each figure under its table.
@@ -14,7 +14,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from .systems import ALL_SYSTEMS  # noqa: E402
+from .registry import ALL_SYSTEMS  # noqa: E402
 
 SNR_COLS = ["mixed_-10", "mixed_-5", "mixed_0", "mixed_5", "mixed_10", "clean"]
 SNR_X = [-10, -5, 0, 5, 10, 15]          # clean drawn at 15
