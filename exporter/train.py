@@ -34,7 +34,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 # Passive OpenMP waits: on a shared 2-core machine, spinning threads thrash
@@ -122,7 +122,7 @@ def validate(tts: TTS | None, asr: ASR, seqs: list[list[int]], fe: TorchFrontEnd
     return res
 
 
-# ----------------------------------------------------------------------------- main loop
+# ----------------------------------------------------------------------------- command line
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="artoo-train", description="Co-train the Artoo TTS transmitter and Conformer-CTC receiver (three-phase curriculum).")
     p.add_argument("--steps", type=int, default=6000, help="total optimisation steps (default 6000, ~90 min on 2 CPU cores at batch 24)")
@@ -156,19 +156,48 @@ def save(path: Path, state: dict) -> None:
     os.replace(tmp, path)
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+# ----------------------------------------------------------------------------- setup
+@dataclass
+class Placement:
+    """Where this process trains: its DDP rank among world processes, and its device."""
+
+    world: int
+    rank: int
+    dev: torch.device
+
+    @property
+    def main_proc(self) -> bool:
+        return self.rank == 0
+
+
+@dataclass
+class Models:
+    """The two networks with their optimisers and lr schedules; tts_m / asr_m
+    are what the forward passes call (DDP-wrapped in a multi-process run)."""
+
+    tts: TTS
+    asr: ASR
+    opt_tts: torch.optim.Optimizer
+    opt_asr: torch.optim.Optimizer
+    sch_tts: torch.optim.lr_scheduler.LambdaLR
+    sch_asr: torch.optim.lr_scheduler.LambdaLR
+    tts_m: torch.nn.Module
+    asr_m: torch.nn.Module
+
+
+def check_args(args: argparse.Namespace) -> int | None:
+    """Exit status 2 (with the reason on stderr) for arguments training cannot run with; None if fine."""
     if args.steps < 1 or args.batch_size < 1:
         print("artoo-train: --steps and --batch-size must be positive", file=sys.stderr)
         return 2
     if args.device == "cuda" and not torch.cuda.is_available():
         print("artoo-train: --device cuda but CUDA is not available", file=sys.stderr)
         return 2
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    return None
 
-    # DDP when launched by torchrun (WORLD_SIZE > 1); otherwise a plain process.
+
+def placement(args: argparse.Namespace) -> Placement:
+    """DDP when launched by torchrun (WORLD_SIZE > 1); otherwise a plain process."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     if world > 1:
@@ -176,145 +205,171 @@ def main(argv: list[str] | None = None) -> int:
     dev = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if args.device == "cuda" else "cpu")
     if dev.type == "cuda":
         torch.cuda.set_device(dev)
-    main_proc = rank == 0
+    return Placement(world, rank, dev)
 
-    out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(args.seed + rank)
-    corpus = build_corpus()
-    vrng = np.random.default_rng(99)
-    val_seqs = [framed(p, vrng) for p in corpus["val"][: args.val_size]]
 
+def build_models(args: argparse.Namespace, dev: torch.device) -> Models:
     tts = TTS(TTSConfig()).to(dev)
     asr = ASR(ASRConfig()).to(dev)
     opt_tts = torch.optim.AdamW(tts.parameters(), lr=args.lr_tts, weight_decay=1e-2)
     opt_asr = torch.optim.AdamW(asr.parameters(), lr=args.lr_asr, weight_decay=1e-2)
     sch_tts = torch.optim.lr_scheduler.LambdaLR(opt_tts, lr_lambda(args.warmup, args.steps))
     sch_asr = torch.optim.lr_scheduler.LambdaLR(opt_asr, lr_lambda(args.warmup, args.steps))
-    step, best = 0, float("inf")
-    if args.resume and (out / "last.pt").exists():
-        st = torch.load(out / "last.pt", map_location=dev, weights_only=False)
-        tts.load_state_dict(st["tts"]); asr.load_state_dict(st["asr"])
-        opt_tts.load_state_dict(st["opt_tts"]); opt_asr.load_state_dict(st["opt_asr"])
-        sch_tts.load_state_dict(st["sch_tts"]); sch_asr.load_state_dict(st["sch_asr"])
-        step, best = st["step"], st.get("best", float("inf"))
-        torch.set_rng_state(st["torch_rng"])
-        log.info("resumed from %s at step %d", out / "last.pt", step)
-    tts_m, asr_m = tts, asr
+    return Models(tts, asr, opt_tts, opt_asr, sch_tts, sch_asr, tts, asr)
+
+
+def resume(m: Models, path: Path, dev: torch.device) -> tuple[int, float]:
+    """Restore weights, optimisers, schedules and the torch RNG from last.pt; (step, best score)."""
+    st = torch.load(path, map_location=dev, weights_only=False)
+    m.tts.load_state_dict(st["tts"]); m.asr.load_state_dict(st["asr"])
+    m.opt_tts.load_state_dict(st["opt_tts"]); m.opt_asr.load_state_dict(st["opt_asr"])
+    m.sch_tts.load_state_dict(st["sch_tts"]); m.sch_asr.load_state_dict(st["sch_asr"])
+    step, best = st["step"], st.get("best", float("inf"))
+    torch.set_rng_state(st["torch_rng"])
+    log.info("resumed from %s at step %d", path, step)
+    return step, best
+
+
+def wrap_ddp(m: Models, world: int) -> None:
     if world > 1:
-        tts_m = torch.nn.parallel.DistributedDataParallel(tts, find_unused_parameters=True)
-        asr_m = torch.nn.parallel.DistributedDataParallel(asr, find_unused_parameters=True)
-    if main_proc:
-        log.info("TTS %d params, ASR %d params", count_params(tts), count_params(asr))
+        m.tts_m = torch.nn.parallel.DistributedDataParallel(m.tts, find_unused_parameters=True)
+        m.asr_m = torch.nn.parallel.DistributedDataParallel(m.asr, find_unused_parameters=True)
 
-    ds = PSBatches(corpus["train"], args.batch_size, seed=args.seed * 100_003 + step * 7 + rank)
-    loader = iter(torch.utils.data.DataLoader(ds, batch_size=None, num_workers=args.workers, persistent_workers=args.workers > 0))
-    fe = TorchFrontEnd(device="cpu")
-    rng = np.random.default_rng(args.seed * 31 + step + rank)
-    gen = torch.Generator().manual_seed(args.seed * 17 + step + rank)
-    metrics_f = open(out / "metrics.jsonl", "a") if main_proc else None
-    meta = {"tts_cfg": asdict(tts.cfg), "asr_cfg": asdict(asr.cfg), "audio_cfg": AUDIO.to_dict(), "frame_cfg": FRAME.to_dict(), "args": {k: str(v) for k, v in vars(args).items()}}
 
-    bar = None
-    if main_proc and not args.quiet:
-        from tqdm import tqdm
+def checkpoint_meta(args: argparse.Namespace, m: Models) -> dict:
+    """What every checkpoint records besides the weights: configs and arguments."""
+    return {"tts_cfg": asdict(m.tts.cfg), "asr_cfg": asdict(m.asr.cfg), "audio_cfg": AUDIO.to_dict(), "frame_cfg": FRAME.to_dict(),
+            "args": {k: str(v) for k, v in vars(args).items()}}
 
-        bar = tqdm(total=args.steps, initial=step, desc="artoo-train", dynamic_ncols=True)
-    t_start = time.time()
-    while step < args.steps:
-        phase, alpha = phase_of(step, args.steps, args.phase0, args.phase1)
-        if args.ps_only:
-            phase, alpha = 0, 0.0
-        b = next(loader)
-        tokens, tok_len = b["tokens"].to(dev), b["tok_len"].to(dev)
-        losses: dict[str, torch.Tensor] = {}
-        # The receiver always keeps learning PS audio through the waveform channel.
-        ps_mel = mel_augment(b["ps_rx"], b["ps_len"], None, gen, strong=False).to(dev)
-        losses["ctc_ps"] = (1.0 if phase < 2 else 0.25) * ctc(asr_m, ps_mel, b["ps_len"].to(dev), tokens, tok_len)
-        if not args.ps_only:
-            # The TTS (the expensive half: its decoder runs at frame rate) sees
-            # the first --tts-frac of the batch; the ASR sees all of it.
-            nt = max(1, int(round(args.tts_frac * len(tok_len))))
-            tokens, tok_len = tokens[:nt], tok_len[:nt]
-            b["ps_target"] = b["ps_target"][:nt]
-            tokens = tokens[:, : int(tok_len.max())]
-            dur = (tokens != vocab.PAD).long() * FPT
-            mel, fpad, log_dur = tts_m(tokens, durations=dur)
-            mel_len = tok_len * FPT
-            tgt_logdur = torch.log1p(dur.float())
-            tok_mask = (tokens != vocab.PAD).float()
-            losses["dur"] = 0.1 * (((log_dur - tgt_logdur) ** 2) * tok_mask).sum() / tok_mask.sum()
-            w_mel = 1.0 if phase == 0 else max(1.0 - alpha, 0.1) if phase == 1 else 0.0
-            if w_mel > 0:
-                losses["mel"] = w_mel * masked_l1(mel, b["ps_target"].to(dev), mel_len)
-            if phase >= 1:
-                # Gradient into the TTS scaled by alpha, full gradient into the ASR.
-                mel_a = alpha * mel + (1.0 - alpha) * mel.detach()
-                snr_lo = 30.0 - 35.0 * (alpha if phase == 1 else 1.0)
-                m_aug = mel_augment(mel_a.cpu() if dev.type != "cpu" else mel_a, mel_len.cpu(), snr_lo if rng.random() < 0.8 else None, gen, strong=True).to(dev)
-                losses["ctc_tts_mel"] = ctc(asr_m, m_aug, mel_len, tokens, tok_len)
-                nw = max(1, int(round(args.wav_frac * len(tok_len))))
-                sub = mel_a[:nw]
-                with torch.no_grad():
-                    gl = fe.griffin_lim(sub.detach().float().cpu(), n_iter=args.gl_iters_train)
-                rx_mels, ste_ok = [], []
-                for i in range(nw):
-                    n = int(mel_len[i])
-                    wav = ch.peak_normalize(gl[i, : (n - 1) * AUDIO.hop].numpy())
-                    p = ch.sample_channel(rng, (-8.0, 30.0))
-                    rx_mels.append(receive_window(wav, p, rng))
-                    ste_ok.append(abs(p.drift) < 1e-9)
-                rx_t, rx_len = pad_stack(rx_mels)
-                rx_t = rx_t.to(dev)
-                t_common = min(rx_t.shape[1], sub.shape[1])
-                ste_mask = torch.tensor(ste_ok, dtype=torch.float32, device=dev).view(-1, 1, 1)
-                frame_ok = (torch.arange(t_common, device=dev)[None] < torch.minimum(rx_len.to(dev), mel_len[:nw])[:, None]).float().unsqueeze(-1)
-                g = sub[:, :t_common] * ste_mask * frame_ok
-                head = g + (rx_t[:, :t_common] - g).detach()
-                wav_in = torch.cat([head, rx_t[:, t_common:]], dim=1)
-                wav_in = mel_augment(wav_in.cpu() if dev.type != "cpu" else wav_in, rx_len, None, gen, strong=False).to(dev)
-                losses["ctc_tts_wav"] = ctc(asr_m, wav_in, rx_len.to(dev), tokens[:nw], tok_len[:nw])
-                if phase == 2:
-                    with torch.no_grad():
-                        rt_target = fe.logmel(gl).to(dev)
-                    losses["rt"] = 0.2 * masked_l1(sub, rt_target, mel_len[:nw])
-                    reg = regularisers(mel, mel_len)
-                    losses["reg"] = 0.1 * reg["energy"] + 0.01 * reg["smooth"] + 0.1 * reg["band"]
-        total = sum(losses.values())
-        opt_asr.zero_grad(set_to_none=True)
-        opt_tts.zero_grad(set_to_none=True)
-        total.backward()
-        torch.nn.utils.clip_grad_norm_(asr.parameters(), 1.0)
-        opt_asr.step(); sch_asr.step()
-        if not args.ps_only:
-            torch.nn.utils.clip_grad_norm_(tts.parameters(), 1.0)
-            opt_tts.step()
-        sch_tts.step()
-        step += 1
-        if bar:
-            bar.update(1)
-            bar.set_postfix(ph=phase, loss=f"{float(total):.3f}")
-        if main_proc:
-            rec = {"step": step, "phase": phase, "alpha": round(alpha, 4), "t": round(time.time() - t_start, 1), **{k: round(float(v.detach()), 5) for k, v in losses.items()}}
-            if step % args.val_every == 0 or step == args.steps:
-                val = validate(None if args.ps_only else tts, asr, val_seqs, fe)
-                rec["val"] = {k: round(v, 4) for k, v in val.items()}
-                score = val["ps_wav_5dB"] if args.ps_only else (val["tts_wav_clean"] + val["tts_wav_5dB"] + val["tts_wav_0dB"]) / 3
-                # Only phase-2 checkpoints compete for best (earlier ones lean on the PS anchor).
-                if (phase == 2 or args.ps_only) and score < best:
-                    best = score
-                    save(out / "best.pt", {"step": step, "tts": tts.state_dict(), "asr": asr.state_dict(), "val": val, **meta})
-                log.info("step %d val %s", step, json.dumps(rec["val"]))
-            metrics_f.write(json.dumps(rec) + "\n")
-            metrics_f.flush()
-            if step % args.ckpt_every == 0 or step == args.steps:
-                save(out / "last.pt", {"step": step, "best": best, "tts": tts.state_dict(), "asr": asr.state_dict(), "opt_tts": opt_tts.state_dict(), "opt_asr": opt_asr.state_dict(), "sch_tts": sch_tts.state_dict(), "sch_asr": sch_asr.state_dict(), "torch_rng": torch.get_rng_state(), **meta})
-    if bar:
-        bar.close()
-    if main_proc and not (out / "best.pt").exists():
+
+# ----------------------------------------------------------------------------- one step
+def wav_losses(args: argparse.Namespace, m: Models, mel: torch.Tensor, mel_a: torch.Tensor, mel_len: torch.Tensor,
+               tokens: torch.Tensor, tok_len: torch.Tensor, phase: int, fe: TorchFrontEnd, rng: np.random.Generator,
+               gen: torch.Generator, dev: torch.device) -> dict[str, torch.Tensor]:
+    """The deployment path: the first --wav-frac TTS mels through Griffin-Lim,
+    the numpy waveform channel and front end, into the ASR with a straight-through
+    gradient; in phase 2 also the round-trip loss and the regularisers."""
+    losses: dict[str, torch.Tensor] = {}
+    nw = max(1, int(round(args.wav_frac * len(tok_len))))
+    sub = mel_a[:nw]
+    with torch.no_grad():
+        gl = fe.griffin_lim(sub.detach().float().cpu(), n_iter=args.gl_iters_train)
+    rx_mels, ste_ok = [], []
+    for i in range(nw):
+        n = int(mel_len[i])
+        wav = ch.peak_normalize(gl[i, : (n - 1) * AUDIO.hop].numpy())
+        p = ch.sample_channel(rng, (-8.0, 30.0))
+        rx_mels.append(receive_window(wav, p, rng))
+        ste_ok.append(abs(p.drift) < 1e-9)
+    rx_t, rx_len = pad_stack(rx_mels)
+    rx_t = rx_t.to(dev)
+    t_common = min(rx_t.shape[1], sub.shape[1])
+    ste_mask = torch.tensor(ste_ok, dtype=torch.float32, device=dev).view(-1, 1, 1)
+    frame_ok = (torch.arange(t_common, device=dev)[None] < torch.minimum(rx_len.to(dev), mel_len[:nw])[:, None]).float().unsqueeze(-1)
+    g = sub[:, :t_common] * ste_mask * frame_ok
+    head = g + (rx_t[:, :t_common] - g).detach()
+    wav_in = torch.cat([head, rx_t[:, t_common:]], dim=1)
+    wav_in = mel_augment(wav_in.cpu() if dev.type != "cpu" else wav_in, rx_len, None, gen, strong=False).to(dev)
+    losses["ctc_tts_wav"] = ctc(m.asr_m, wav_in, rx_len.to(dev), tokens[:nw], tok_len[:nw])
+    if phase == 2:
+        with torch.no_grad():
+            rt_target = fe.logmel(gl).to(dev)
+        losses["rt"] = 0.2 * masked_l1(sub, rt_target, mel_len[:nw])
+        reg = regularisers(mel, mel_len)
+        losses["reg"] = 0.1 * reg["energy"] + 0.01 * reg["smooth"] + 0.1 * reg["band"]
+    return losses
+
+
+def tts_losses(args: argparse.Namespace, m: Models, b: dict, tokens: torch.Tensor, tok_len: torch.Tensor, phase: int,
+               alpha: float, fe: TorchFrontEnd, rng: np.random.Generator, gen: torch.Generator,
+               dev: torch.device) -> dict[str, torch.Tensor]:
+    """The TTS half: durations, PS-mel imitation, and from phase 1 CTC on its mel
+    (gradient into the TTS scaled by alpha) and on its waveform (:func:`wav_losses`)."""
+    losses: dict[str, torch.Tensor] = {}
+    # The TTS (the expensive half: its decoder runs at frame rate) sees
+    # the first --tts-frac of the batch; the ASR sees all of it.
+    nt = max(1, int(round(args.tts_frac * len(tok_len))))
+    tokens, tok_len = tokens[:nt], tok_len[:nt]
+    ps_target = b["ps_target"][:nt]
+    tokens = tokens[:, : int(tok_len.max())]
+    dur = (tokens != vocab.PAD).long() * FPT
+    mel, fpad, log_dur = m.tts_m(tokens, durations=dur)
+    mel_len = tok_len * FPT
+    tgt_logdur = torch.log1p(dur.float())
+    tok_mask = (tokens != vocab.PAD).float()
+    losses["dur"] = 0.1 * (((log_dur - tgt_logdur) ** 2) * tok_mask).sum() / tok_mask.sum()
+    w_mel = 1.0 if phase == 0 else max(1.0 - alpha, 0.1) if phase == 1 else 0.0
+    if w_mel > 0:
+        losses["mel"] = w_mel * masked_l1(mel, ps_target.to(dev), mel_len)
+    if phase >= 1:
+        # Gradient into the TTS scaled by alpha, full gradient into the ASR.
+        mel_a = alpha * mel + (1.0 - alpha) * mel.detach()
+        snr_lo = 30.0 - 35.0 * (alpha if phase == 1 else 1.0)
+        m_aug = mel_augment(mel_a.cpu() if dev.type != "cpu" else mel_a, mel_len.cpu(), snr_lo if rng.random() < 0.8 else None, gen, strong=True).to(dev)
+        losses["ctc_tts_mel"] = ctc(m.asr_m, m_aug, mel_len, tokens, tok_len)
+        losses.update(wav_losses(args, m, mel, mel_a, mel_len, tokens, tok_len, phase, fe, rng, gen, dev))
+    return losses
+
+
+def step_losses(args: argparse.Namespace, m: Models, b: dict, phase: int, alpha: float, fe: TorchFrontEnd,
+                rng: np.random.Generator, gen: torch.Generator, dev: torch.device) -> dict[str, torch.Tensor]:
+    """Every loss of one batch, in a fixed order (their sum is the objective)."""
+    tokens, tok_len = b["tokens"].to(dev), b["tok_len"].to(dev)
+    losses: dict[str, torch.Tensor] = {}
+    # The receiver always keeps learning PS audio through the waveform channel.
+    ps_mel = mel_augment(b["ps_rx"], b["ps_len"], None, gen, strong=False).to(dev)
+    losses["ctc_ps"] = (1.0 if phase < 2 else 0.25) * ctc(m.asr_m, ps_mel, b["ps_len"].to(dev), tokens, tok_len)
+    if not args.ps_only:
+        losses.update(tts_losses(args, m, b, tokens, tok_len, phase, alpha, fe, rng, gen, dev))
+    return losses
+
+
+def optimise(args: argparse.Namespace, m: Models, losses: dict[str, torch.Tensor]) -> torch.Tensor:
+    """One optimiser step on the sum of the losses (the TTS stays put with --ps-only); the total."""
+    total = sum(losses.values())
+    m.opt_asr.zero_grad(set_to_none=True)
+    m.opt_tts.zero_grad(set_to_none=True)
+    total.backward()
+    torch.nn.utils.clip_grad_norm_(m.asr.parameters(), 1.0)
+    m.opt_asr.step(); m.sch_asr.step()
+    if not args.ps_only:
+        torch.nn.utils.clip_grad_norm_(m.tts.parameters(), 1.0)
+        m.opt_tts.step()
+    m.sch_tts.step()
+    return total
+
+
+# ----------------------------------------------------------------------------- metrics and checkpoints
+def record_step(args: argparse.Namespace, m: Models, out: Path, metrics_f, rec: dict, step: int, phase: int, best: float,
+                val_seqs: list[list[int]], fe: TorchFrontEnd, meta: dict) -> float:
+    """Main process, after a step: validate when due (best.pt if the score
+    improved), append the metrics line, write last.pt when due; the best score."""
+    if step % args.val_every == 0 or step == args.steps:
+        val = validate(None if args.ps_only else m.tts, m.asr, val_seqs, fe)
+        rec["val"] = {k: round(v, 4) for k, v in val.items()}
+        score = val["ps_wav_5dB"] if args.ps_only else (val["tts_wav_clean"] + val["tts_wav_5dB"] + val["tts_wav_0dB"]) / 3
+        # Only phase-2 checkpoints compete for best (earlier ones lean on the PS anchor).
+        if (phase == 2 or args.ps_only) and score < best:
+            best = score
+            save(out / "best.pt", {"step": step, "tts": m.tts.state_dict(), "asr": m.asr.state_dict(), "val": val, **meta})
+        log.info("step %d val %s", step, json.dumps(rec["val"]))
+    metrics_f.write(json.dumps(rec) + "\n")
+    metrics_f.flush()
+    if step % args.ckpt_every == 0 or step == args.steps:
+        save(out / "last.pt", {"step": step, "best": best, "tts": m.tts.state_dict(), "asr": m.asr.state_dict(),
+                               "opt_tts": m.opt_tts.state_dict(), "opt_asr": m.opt_asr.state_dict(),
+                               "sch_tts": m.sch_tts.state_dict(), "sch_asr": m.sch_asr.state_dict(),
+                               "torch_rng": torch.get_rng_state(), **meta})
+    return best
+
+
+def finish(args: argparse.Namespace, out: Path, corpus: dict, meta: dict) -> None:
+    """Main process, after the loop: a best.pt even if no phase-2 validation
+    ran, then the duration calibration into it."""
+    if not (out / "best.pt").exists():
         st = torch.load(out / "last.pt", weights_only=False)
         save(out / "best.pt", {"step": st["step"], "tts": st["tts"], "asr": st["asr"], "val": {}, **meta})
-    if main_proc and not args.ps_only and args.calibrate_steps > 0:
+    if not args.ps_only and args.calibrate_steps > 0:
         # Last stage: fit the duration predictor on unpadded batches (exporter/durations.py).
         from .durations import calibrate
 
@@ -325,7 +380,75 @@ def main(argv: list[str] | None = None) -> int:
         st["tts"], st["duration_calibration"] = tts_cal.state_dict(), {"steps": args.calibrate_steps, "histogram": hist}
         save(out / "best.pt", st)
         log.info("duration calibration: %s", dict(sorted(hist.items())))
-    if world > 1:
+
+
+# ----------------------------------------------------------------------------- main loop
+def train_loop(args: argparse.Namespace, m: Models, place: Placement, corpus: dict, val_seqs: list[list[int]],
+               step: int, best: float, meta: dict) -> None:
+    """From step to --steps. Data, channel RNG and augmentation generator are
+    seeded from (seed, step, rank), so a resumed run draws fresh batches."""
+    out: Path = args.out
+    dev = place.dev
+    ds = PSBatches(corpus["train"], args.batch_size, seed=args.seed * 100_003 + step * 7 + place.rank)
+    loader = iter(torch.utils.data.DataLoader(ds, batch_size=None, num_workers=args.workers, persistent_workers=args.workers > 0))
+    fe = TorchFrontEnd(device="cpu")
+    rng = np.random.default_rng(args.seed * 31 + step + place.rank)
+    gen = torch.Generator().manual_seed(args.seed * 17 + step + place.rank)
+    metrics_f = open(out / "metrics.jsonl", "a") if place.main_proc else None
+    bar = None
+    if place.main_proc and not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=args.steps, initial=step, desc="artoo-train", dynamic_ncols=True)
+    t_start = time.time()
+    while step < args.steps:
+        phase, alpha = phase_of(step, args.steps, args.phase0, args.phase1)
+        if args.ps_only:
+            phase, alpha = 0, 0.0
+        losses = step_losses(args, m, next(loader), phase, alpha, fe, rng, gen, dev)
+        total = optimise(args, m, losses)
+        step += 1
+        if bar:
+            bar.update(1)
+            bar.set_postfix(ph=phase, loss=f"{float(total):.3f}")
+        if place.main_proc:
+            rec = {"step": step, "phase": phase, "alpha": round(alpha, 4), "t": round(time.time() - t_start, 1), **{k: round(float(v.detach()), 5) for k, v in losses.items()}}
+            best = record_step(args, m, out, metrics_f, rec, step, phase, best, val_seqs, fe, meta)
+    if bar:
+        bar.close()
+    if metrics_f is not None:
+        metrics_f.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    bad = check_args(args)
+    if bad is not None:
+        return bad
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    place = placement(args)
+
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(args.seed + place.rank)
+    corpus = build_corpus()
+    vrng = np.random.default_rng(99)
+    val_seqs = [framed(p, vrng) for p in corpus["val"][: args.val_size]]
+
+    m = build_models(args, place.dev)
+    step, best = 0, float("inf")
+    if args.resume and (out / "last.pt").exists():
+        step, best = resume(m, out / "last.pt", place.dev)
+    wrap_ddp(m, place.world)
+    if place.main_proc:
+        log.info("TTS %d params, ASR %d params", count_params(m.tts), count_params(m.asr))
+    meta = checkpoint_meta(args, m)
+    train_loop(args, m, place, corpus, val_seqs, step, best, meta)
+    if place.main_proc:
+        finish(args, out, corpus, meta)
+    if place.world > 1:
         torch.distributed.destroy_process_group()
     return 0
 
