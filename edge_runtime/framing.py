@@ -92,6 +92,10 @@ N_DIGITS = 64
 BROADCAST = 63
 MAX_ID = 62             # robot ids 0..62 may be addressed; 63 is broadcast
 MAX_SEGMENTS = 64
+# A copy of a sender's latest message heard within this long of the previous
+# copy is a retransmission, not a new message (Reassembler; a link's retries
+# must all start within it: link.LinkTiming.retry_span_s).
+RETRY_S = 60.0
 SEQ_MOD = 16            # seq bits on the air (16 bits with authentication)
 AUTH_SEQ_MOD = 1 << 16
 LEVELS = (1, 2, 3)
@@ -581,7 +585,7 @@ class Reassembler:
     """
 
     def __init__(self, dedupe_s: float = 10.0, timeout_s: float = 60.0,
-                 max_partial: int = 32, max_history: int = 256, retry_s: float = 60.0) -> None:
+                 max_partial: int = 32, max_history: int = 256, retry_s: float = RETRY_S) -> None:
         self.dedupe_s = float(dedupe_s)
         self.retry_s = max(float(retry_s), self.dedupe_s)
         self.timeout_s = float(timeout_s)

@@ -89,6 +89,13 @@ class LinkTiming:
     echo_s: float = 0.1        # after our own transmission (its 0.15 s tail included): audio I/O latency
     max_energy_busy_s: float = 4.0  # energy alone holds the air at most this long (noise, not a frame)
     chirp_hold_s: float = 2.5  # a sensed chirp holds the air until the receiver takes it over, at most this
+    # no retry starts later than this after the first try: every copy then falls
+    # inside the receivers' de-duplication window (framing.RETRY_S, from the latest copy)
+    retry_span_s: float = framing.RETRY_S - 15.0
+    # NAV (802.11's virtual carrier sense): after someone else's frame to a third
+    # robot, or one we could not read, the air stays reserved this long for
+    # its ACK, whose receiver may need until the end of its detection to decode
+    nav_s: float = 2.5
 
 
 class CarrierSense:
@@ -276,6 +283,7 @@ class LinkCore:
         self._energy_busy_since: float | None = None
         self._busy = False
         self._frame_until = -1.0           # a frame we decoded early is on the air until then
+        self._nav_until = -1.0             # no data frame of ours before then (LinkTiming.nav_s)
         self._backoff: int | None = None   # slots left; None: none drawn
         self._slot_clock = 0.0             # idle time accumulated towards the next slot
         self.stats = dict(data_tx=0, ack_tx=0, retries=0, acknowledged=0, failed=0,
@@ -343,12 +351,16 @@ class LinkCore:
         head = self._head()
         if head is None or head.state == "ack_wait":
             return None
-        if self._busy:
+        if head.tries and now - (head.first_on_air_s or now) > self.t.retry_span_s:
+            self._give_up(head, now)
+            return None
+        if self._busy or now < self._nav_until:
             # DCF: a frame that finds the air busy always backs off, even if an
             # earlier backoff ran out (else every waiting robot goes at once)
             if not self._backoff:
                 self._draw_backoff(head.tries)
             return None
+        idle = now - max(self._idle_since, self._nav_until)
         if self._backoff is None and head.tries == 0 and idle >= self.t.difs_s:
             return self._start_data(head, now)
         if self._backoff is None:
@@ -433,15 +445,17 @@ class LinkCore:
             return
         if not head.reliable:
             self._finish(head, "sent", now)
-        elif head.tries > self.retries:
-            self._finish(head, "failed", now)
-            self.stats["failed"] += 1
-            log.info("no acknowledgement from %d for seq %d after %d tries", head.to, head.seq,
-                     head.tries)
+        elif head.tries > self.retries or now - (head.first_on_air_s or now) > self.t.retry_span_s:
+            self._give_up(head, now)
         else:
             head.state = "queued"
             head.ack_deadline_s = None
             self._draw_backoff(head.tries)
+
+    def _give_up(self, out: Outgoing, now: float) -> None:
+        self._finish(out, "failed", now)
+        self.stats["failed"] += 1
+        log.info("no acknowledgement from %d for seq %d after %d tries", out.to, out.seq, out.tries)
 
     def _finish(self, out: Outgoing, state: str, now: float) -> None:
         if hasattr(self.rx, "unexpect"):
@@ -469,6 +483,10 @@ class LinkCore:
     def _handle(self, msgs: list[Any]) -> list[Any]:
         delivered = []
         now = self.now
+        events = getattr(self.rx, "nav_events", None)
+        while events:
+            # a frame to a third robot, or one we could not read: its ACK may follow
+            self._nav_until = max(self._nav_until, events.popleft() + self.t.nav_s)
         for m in msgs:
             # decoded before its tail had passed: the frame holds the air until it ends
             self._frame_until = max(self._frame_until, float(m.end_s) + FRAME.tail_s)
@@ -532,7 +550,7 @@ class LinkCore:
             if self._busy:
                 self._busy = False
                 self._idle_since = t
-            if self._backoff and t - self._idle_since >= self.t.difs_s:
+            if self._backoff and t - max(self._idle_since, self._nav_until) >= self.t.difs_s:
                 self._slot_clock += hop_s
                 if self._slot_clock >= self.t.slot_s - 1e-9:
                     self._slot_clock = 0.0

@@ -114,6 +114,7 @@ class _Attempt:
     logp: np.ndarray | None = None  # the window's CTC log-posteriors (for the list search)
     n_real: int = 0            # receiver samples the ASR frames span
     shift: int = 0             # window start relative to the detection's first token
+    full_done: bool = False    # already given the full schedule (Receiver._early)
 
     @property
     def confidence(self) -> float:
@@ -137,6 +138,7 @@ class _Pending:
     best: _Attempt | None = None
     longest: _Attempt | None = None
     attempts: list = field(default_factory=list)   # every window decoded (<= EARLY_ATTEMPTS)
+    full_runs: int = 0         # windows given the full schedule so far (<= FINAL_WINDOWS in all)
     # (word, level, erasures) -> decode_word result: windows of one detection
     # often read the same tokens, and a word is never worth decoding twice
     memo: dict = field(default_factory=dict)
@@ -213,7 +215,7 @@ class Receiver:
 
     def __init__(self, models_dir: str | None = None, bundle: Any = None, threads: int = 1,
                  sample_rate: int = AUDIO.sample_rate, *, threshold: float = DEFAULT_THRESHOLD,
-                 early_step_s: float = 0.5, dedupe_s: float = 10.0, retry_s: float = 60.0,
+                 early_step_s: float = 0.5, dedupe_s: float = 10.0, retry_s: float = framing.RETRY_S,
                  min_invalid_tokens: int = 4, recover: bool = True,
                  my_id: int | None = None, accept_from: Iterable[int] | None = None,
                  key: Key | None = None, replay_state: str | None = None,
@@ -275,6 +277,10 @@ class Receiver:
         self.combine_s = float(combine_s)
         self._seg_info: OrderedDict[tuple[int, int], dict[int, _SegInfo]] = OrderedDict()
         self._expected: dict[Any, Expected] = {}
+        # end times (stream s) of frames an ACK may answer that are not ours to
+        # answer: data to another robot, or a detection that failed its checks
+        # (a link keeps the air free for that ACK: LinkTiming.nav_s)
+        self.nav_events: deque[float] = deque(maxlen=16)
 
     # ------------------------------------------------------------------ public
     def expect(self, key: Any, frame: Expected) -> None:
@@ -487,16 +493,42 @@ class Receiver:
         if end is not None:
             n = min(end + self.tail_pad, p.limit) - p.token_start
             if self._key(n) not in p.tried:
-                att = self._attempt(p, n)
+                att = self._early(p, self._attempt(p, n))
                 if att.segment is not None:
                     return True, self._accept(p, att)
             return False, []
         if not reliable and n_av >= p.next_len:
             p.next_len = n_av + self.early_step
-            att = self._attempt(p, n_av)
+            att = self._early(p, self._attempt(p, n_av))
             if att.segment is not None:
                 return True, self._accept(p, att)
         return False, []
+
+    def _closed(self, p: _Pending, w: _Attempt) -> bool:
+        """Does ``w`` hold a whole SOS..EOS span with audio after its EOS?
+        (A window cut inside the tokens ends in an EOS the ASR adds at the edge.)"""
+        return (w.logp is not None and bool(w.tokens) and w.tokens[0] == vocab.SOS
+                and w.tokens[-1] == vocab.EOS
+                and p.token_start + w.shift + w.length - w.end >= self.tail_pad)
+
+    def _early(self, p: _Pending, att: _Attempt) -> _Attempt:
+        """A failed window whose span is closed gets the full schedule now,
+        not at the detection's end (up to ~3 s later): a link's ACK is owed
+        as soon as the frame can be read. Such runs count against
+        framing.FINAL_WINDOWS, so the false-accept budget does not grow."""
+        if (att.segment is not None or not self.recover or p.full_runs >= framing.FINAL_WINDOWS
+                or not self._closed(p, att)):
+            return att
+        assert att.logp is not None
+        p.full_runs += 1
+        att.full_done = True
+        full = self._read(p, att.logp, att.logp.argmax(axis=1), att.n_real, att.length, att.shift,
+                          full=True)
+        if full.segment is not None:
+            self.stats["recovered"] += 1
+            log.debug("detection at %.2f s decoded early by the full FEC schedule", p.chirp_start / SR)
+            return full
+        return att
 
     @staticmethod
     def _key(n: int) -> int:
@@ -575,10 +607,7 @@ class Receiver:
         # posterior *sum* of p.best favours long windows full of noise tokens).
         # A window cut inside the tokens ends in an EOS the ASR adds at the
         # edge: only spans with audio after their EOS count as complete.
-        closed = sorted((w for w in p.attempts if w.logp is not None and w.tokens
-                         and w.tokens[0] == vocab.SOS and w.tokens[-1] == vocab.EOS
-                         and p.token_start + w.shift + w.length - w.end >= self.tail_pad),
-                        key=lambda w: -w.confidence)
+        closed = sorted((w for w in p.attempts if self._closed(p, w)), key=lambda w: -w.confidence)
         windows: list[_Attempt] = []
         if closed:
             # the window the ASR was trained on ends just after the tokens:
@@ -590,7 +619,9 @@ class Receiver:
         for w in (p.best, p.longest):
             if w is not None and w.logp is not None and all(w is not v for v in windows):
                 windows.append(w)
-        for w in windows[: framing.FINAL_WINDOWS]:
+        # windows read early (``_early``) already had it, and count in the budget
+        windows = [w for w in windows if not w.full_done]
+        for w in windows[: max(0, framing.FINAL_WINDOWS - p.full_runs)]:
             lp = w.logp
             att = self._read(p, lp, lp.argmax(axis=1), w.n_real, w.length, w.shift, full=True)
             if att.segment is not None:
@@ -760,6 +791,8 @@ class Receiver:
             return []
         if seg.count == 1 and framing.parse_ack(seg.payload) is not None:
             return self._ack(p, att, seg)
+        if self.my_id is not None and seg.dest not in (self.my_id, framing.BROADCAST) and seg.last:
+            self.nav_events.append(att.end / SR)
         key = (seg.sender, seg.seq % framing.SEQ_MOD)
         info = self._seg_info.pop(key, {})
         # Forgotten as the reassembler forgets a partial message: after
@@ -871,6 +904,7 @@ class Receiver:
         if att is None or len(att.tokens) < self.min_invalid_tokens:
             return []
         self.stats["invalid"] += 1
+        self.nav_events.append(max(att.end, p.token_start) / SR)
         payload = framing.guess_payload(att.tokens)
         log.debug("detection at %.2f s failed its checks (%d tokens)", p.chirp_start / SR,
                   len(att.tokens))

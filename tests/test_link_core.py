@@ -98,3 +98,47 @@ def test_chirp_sensor_sees_a_talker_within_its_lead(bundle):
         s = ChirpSensor()
         y = load_noise(rel) * np.float32(0.1)
         assert not any(s.push(y[i: i + 320])[0] for i in range(0, len(y), 320)), rel
+
+
+def test_no_retry_starts_after_the_retry_span(bundle):
+    """Retries must fall inside the receivers' de-duplication window
+    (framing.RETRY_S, counted from the latest copy): a send whose next try
+    would start later than retry_span_s after its first gives up instead."""
+    t = LinkTiming(retry_span_s=4.0)
+    rs = [bl.make_robot(1, bundle, [(3, vocab.encode("hello"))], True, 0, t)]
+    air = bl.Air(30.0, 0.0, 0)
+    bl.simulate(rs, air, 25.0, progress=False)
+    out = rs[0].sent[0]
+    starts = [o.start / bl.SR for o in air.on_air if o.kind == "data"]
+    assert out.state == "failed" and 1 <= out.tries < 4
+    assert max(starts) - min(starts) <= 4.0 + 1e-6
+    assert LinkTiming().retry_span_s < framing.RETRY_S
+
+
+def test_nav_keeps_the_air_for_a_third_robots_ack(bundle):
+    """Robot 2 hears robot 1's frame to robot 3 (absent here, so no ACK comes)
+    and holds its own data frame for nav_s after that frame: the time robot 3
+    would need to decode it and answer. Without the NAV it goes earlier."""
+    def run(timing: LinkTiming) -> tuple[float, float]:
+        rs = [bl.make_robot(1, bundle, [(3, vocab.encode("<GOTO> bay 3"))], True, 0, timing),
+              bl.make_robot(2, bundle, [(1, vocab.encode("hi"))], True, 0, timing)]
+        rs[1].next_at = 1e9
+
+        class SubmitWhileRobot1Talks(list):
+            def append(self, o):
+                if o.robot == 1 and o.kind == "data" and rs[1].next_at == 1e9:
+                    rs[1].next_at = o.start / bl.SR + 0.5
+                super().append(o)
+        air = bl.Air(20.0, 0.0, 0)
+        air.on_air = SubmitWhileRobot1Talks()
+        bl.simulate(rs, air, 18.0, progress=False)
+        first = next(o for o in air.on_air if o.robot == 1)
+        mine = next(o for o in air.on_air if o.robot == 2 and o.kind == "data")
+        assert rs[1].core.rx.stats["not_for_us"] >= 1
+        return (first.start + len(first.audio) - bl.TAIL) / bl.SR, mine.start / bl.SR
+
+    nav = LinkTiming().nav_s
+    end1, with_nav = run(LinkTiming())
+    assert with_nav >= end1 + nav
+    end0, without = run(LinkTiming(nav_s=0.0))    # the same backoff draw, no reservation
+    assert end0 == end1 and with_nav - without >= nav - 0.2
