@@ -85,13 +85,13 @@ class LinkTiming:
     cw_min: int = 32           # backoff window, slots (first try): two contenders collide in the same slot
     cw_max: int = 32           # no growth: most losses are noise, not collisions, and a give-up stays < 30 s
     ack_margin_s: float = 0.7  # ack wait = decode + sifs + ACK air time + decode + this
-    ack_stale_s: float = 2.0   # an ACK not on the air this long after its message is dropped
+    ack_stale_s: float = 3.0   # an ACK not on the air this long after its message is dropped (the sender retries by then)
     echo_s: float = 0.1        # after our own transmission (its 0.15 s tail included): audio I/O latency
     max_energy_busy_s: float = 4.0  # energy alone holds the air at most this long (noise, not a frame)
     chirp_hold_s: float = 2.5  # a sensed chirp holds the air until the receiver takes it over, at most this
     # no retry starts later than this after the first try: every copy then falls
     # inside the receivers' de-duplication window (framing.RETRY_S, from the latest copy)
-    retry_span_s: float = framing.RETRY_S - 15.0
+    retry_span_s: float = framing.RETRY_S - 5.0
     # NAV (802.11's virtual carrier sense): after someone else's frame to a third
     # robot, or one we could not read, the air stays reserved this long for
     # its ACK, whose receiver may need until the end of its detection to decode
