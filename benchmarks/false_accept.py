@@ -73,22 +73,40 @@ def garbage_tokens(kind: str, rng: np.random.Generator) -> tuple[list[int], list
     return [vocab.SOS, *word, vocab.EOS], payload
 
 
-def run_garbage(bundle, n: int, seed: int, per_stream: int = 40, log=None) -> dict:
+# --expected: every receiver waits for this ACK (edge_runtime.expect), and a
+# fourth kind of garbage is the same peer's ACK of another seq to the same
+# robot, with 1-3 symbols wrong: the frames closest to the one expected.
+EXPECT_ACK = dict(seq=3, sender=5, dest=7)
+
+
+def rival_ack(rng: np.random.Generator) -> list[int]:
+    spk = np.asarray(framing.SPEAKABLE)
+    seq = (EXPECT_ACK["seq"] + int(rng.integers(1, framing.SEQ_MOD))) % framing.SEQ_MOD
+    seg = list(framing.frame_message(framing.ack_payload(seq), 0, sender=EXPECT_ACK["sender"],
+                                     dest=EXPECT_ACK["dest"]).segments[0])
+    for p in rng.choice(np.arange(1, len(seg) - 1), int(rng.integers(1, 4)), replace=False):
+        seg[p] = int(rng.choice(spk[spk != seg[p]]))
+    return seg
+
+
+def run_garbage(bundle, n: int, seed: int, per_stream: int = 40, log=None,
+                expected: bool = False) -> dict:
     from exporter import channel as ch
-    from edge_runtime import Receiver, Transmitter
+    from edge_runtime import Receiver, Transmitter, expect
 
     tx = Transmitter(bundle=bundle)
     rng = np.random.default_rng([seed, 404])
-    res = dict(n=0, valid=0, recovered=0, detections=0, invalid=0, decodes=0,
-               by_kind={k: 0 for k in KINDS}, wrong=[])
+    kinds_all = KINDS + (("rival_ack",) if expected else ())
+    res = dict(n=0, valid=0, recovered=0, detections=0, invalid=0, decodes=0, matched=0,
+               by_kind={k: 0 for k in kinds_all}, wrong=[])
     t0 = time.perf_counter()
     while res["n"] < n:
         m = min(per_stream, n - res["n"])
         parts, kinds, originals = [np.zeros(int(0.5 * SR), np.float32)], [], set()
         for _ in range(m):
-            kind = KINDS[int(rng.integers(0, len(KINDS)))]
+            kind = kinds_all[int(rng.integers(0, len(kinds_all)))]
             kinds.append(kind)
-            toks, payload = garbage_tokens(kind, rng)
+            toks, payload = (rival_ack(rng), None) if kind == "rival_ack" else garbage_tokens(kind, rng)
             if payload is not None:
                 originals.add(vocab.decode(payload))
             parts.append(tx.segment_audio(toks))
@@ -96,8 +114,16 @@ def run_garbage(bundle, n: int, seed: int, per_stream: int = 40, log=None) -> di
         x = np.concatenate(parts)
         x = ch.add_noise(x, float(rng.uniform(5, 30)), "mixed", rng)
         rx = Receiver(bundle=bundle)
+        if expected:
+            rx.expect("ack", expect.expected_ack(**EXPECT_ACK))
         got = S.receive(rx, x)
+        res["matched"] += rx.stats["matched"]    # never sent: every match is wrong
         for r in got:
+            if r.valid and r.ack is not None and expected and r.sender == EXPECT_ACK["sender"]:
+                if r.ack == EXPECT_ACK["seq"]:
+                    res["valid"] += 1
+                    res["wrong"].append(f"ACK {r.ack}")
+                continue                  # a rival decoded back to itself: not wrong
             if r.valid and r.text in originals:
                 res["recovered"] += 1     # decoded back to the segment it was made from: not wrong
             elif r.valid:
@@ -164,6 +190,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="random token words decoded without audio (default 200000; 0: skip)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--models", default=None)
+    ap.add_argument("--expected", action="store_true",
+                    help="every receiver also waits for one ACK (matched detection, edge_runtime.expect), "
+                         "and a quarter of the garbage is that peer's ACKs of other seqs, 1-3 symbols wrong")
     ap.add_argument("--json", metavar="FILE")
     a = ap.parse_args(argv)
     bundle = S.load_bundle(a.models)
@@ -172,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
     if words:
         print(f"random words (no audio): {words['candidates']} candidate decodes at the worst erasure "
               f"count, {words['accepted']} accepted (bound {words['bound']:.1e} expected)", flush=True)
-    g = run_garbage(bundle, a.n, a.seed, log=log) if a.n > 0 else None
+    g = run_garbage(bundle, a.n, a.seed, log=log, expected=a.expected) if a.n > 0 else None
     print(file=sys.stderr)
     noise = run_noise(bundle, a.noise_min, a.seed) if a.noise_min > 0 else None
     bound = framing.false_accept_bound()
@@ -192,6 +221,11 @@ def _report(g: dict, bound: float) -> None:
     print(f"  decoded back to the real segment they were made from (not wrong): {g['recovered']}")
     print(f"  wrong valid: {g['valid']} of {g['detections']} detections "
           f"(design bound {bound:.1e} per detection -> {bound * g['detections']:.1e} expected)")
+    if "rival_ack" in g["by_kind"]:
+        from edge_runtime import expect
+
+        print(f"  expected-ACK matches (none was sent): {g['matched']} "
+              f"(design bound {expect.false_match_bound(9):.1e} per detection)")
     if g["wrong"]:
         print("wrong valid texts: " + "; ".join(repr(t) for t in g["wrong"][:20]))
 

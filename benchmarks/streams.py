@@ -433,11 +433,13 @@ class Received:
     end_s: float
     at_s: float                   # stream time when feed()/flush() returned it
     confidence: float
+    sender: int | None = None
+    ack: int | None = None        # the seq an ACK frame names
 
     @classmethod
     def of(cls, m: Any, at_s: float) -> "Received":
         return cls(m.text, bool(m.valid), float(m.start_s), float(m.end_s), float(at_s),
-                   float(m.confidence))
+                   float(m.confidence), getattr(m, "sender", None), getattr(m, "ack", None))
 
 
 def receive(rx: Any, wav: np.ndarray, chunk_s: float = CHUNK_S) -> list[Received]:
