@@ -140,3 +140,27 @@ def test_receiver_hears_an_expected_ack_the_fec_cannot_repair():
     rx.expect("ack", exp)
     rx.unexpect("ack")
     assert [m for m in feed_all(rx, wav) if m.valid] == []
+
+
+def test_false_match_bound_matches_monte_carlo(ack5):
+    """The per-window term of false_match_bound is the binomial tail of check
+    symbols that coincide: draw words whose every check symbol is the
+    expected one with probability q (q = 1/3, so that the tail is common
+    enough to count), everything else right, no rivals, and count matches."""
+    import dataclasses
+
+    q, n_draws = 1.0 / 3.0, 4000
+    exp = dataclasses.replace(ack5, rivals=np.zeros((0, len(ack5.tokens)), np.int64))
+    rng = np.random.default_rng(7)
+    checks = np.flatnonzero(exp.checks)
+    fl = frame_samples(exp)
+    hits = 0
+    for _ in range(n_draws):
+        w = exp.tokens.copy()
+        for i in checks:
+            if rng.random() >= q:
+                w[i] = other(int(w[i]))
+        hits += expect.match(logp_of(w.tolist()), exp, fl) is not None
+    p = expect.false_match_bound(len(checks), windows=1, q=q)
+    sd = np.sqrt(p * (1 - p) / n_draws)
+    assert abs(hits / n_draws - p) < 4 * sd + 1e-9, (hits / n_draws, p)
