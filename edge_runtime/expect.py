@@ -24,9 +24,9 @@ structure, which the rival rule covers for the closest frames) into the
 expected ones exactly. With ``k`` check symbols and a per-position
 coincidence probability ``q`` that is at most 1/32 for this vocabulary (a
 deliberate overestimate: the speakable alphabet has 121 symbols), the chance
-per window is at most ``C(k, a) q^a`` (:func:`false_match_bound`); for the
-default ACK (k = 9, a = 7) that is 1.0e-9 per window, 1.2e-8 per
-detection over the receiver's windows (``false_match_bound(9)``).
+per window is at most the binomial tail ``sum_{i >= a} C(k, i) q^i (1 - q)^(k - i)``
+(:func:`false_match_bound`); for the default ACK (k = 9, a = 7) that is
+1.0e-9 per window, 1.1e-8 per detection over the receiver's windows.
 
 numpy + stdlib only.
 """
@@ -34,7 +34,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from math import comb
-from typing import Callable, Sequence
+from typing import Callable
 
 import numpy as np
 
