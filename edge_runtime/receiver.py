@@ -619,8 +619,9 @@ class Receiver:
         for w in (p.best, p.longest):
             if w is not None and w.logp is not None and all(w is not v for v in windows):
                 windows.append(w)
-        # windows read early (``_early``) already had it, and count in the budget
-        windows = [w for w in windows if not w.full_done]
+        # windows read early (``_early``) already had it, and count in the budget;
+        # a window whose ASR call failed has nothing to read
+        windows = [w for w in windows if not w.full_done and w.logp is not None]
         for w in windows[: max(0, framing.FINAL_WINDOWS - p.full_runs)]:
             lp = w.logp
             att = self._read(p, lp, lp.argmax(axis=1), w.n_real, w.length, w.shift, full=True)
