@@ -351,7 +351,7 @@ class LinkCore:
         head = self._head()
         if head is None or head.state == "ack_wait":
             return None
-        if head.tries and now - (head.first_on_air_s or now) > self.t.retry_span_s:
+        if head.tries and self._past_retry_span(head, now):
             self._give_up(head, now)
             return None
         if self._busy or now < self._nav_until:
@@ -445,12 +445,16 @@ class LinkCore:
             return
         if not head.reliable:
             self._finish(head, "sent", now)
-        elif head.tries > self.retries or now - (head.first_on_air_s or now) > self.t.retry_span_s:
+        elif head.tries > self.retries or self._past_retry_span(head, now):
             self._give_up(head, now)
         else:
             head.state = "queued"
             head.ack_deadline_s = None
             self._draw_backoff(head.tries)
+
+    def _past_retry_span(self, out: Outgoing, now: float) -> bool:
+        """Would a try starting now fall outside LinkTiming.retry_span_s of the first?"""
+        return now - (out.first_on_air_s or now) > self.t.retry_span_s
 
     def _give_up(self, out: Outgoing, now: float) -> None:
         self._finish(out, "failed", now)
