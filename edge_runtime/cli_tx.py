@@ -107,8 +107,8 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--list-commands", action="store_true",
                    help="print the command tokens (<STOP>, <GO>, ...), one per line, and exit")
     add_link_args(p)
-    p.add_argument("--gl-iters", type=int, default=AUDIO.gl_iters, metavar="N",
-                   help=f"Griffin-Lim iterations (default {AUDIO.gl_iters})")
+    p.add_argument("--gl-iters", type=int, default=None, metavar="N",
+                   help=f"Griffin-Lim iterations (default: the models' artoo.json, {AUDIO.gl_iters} for the shipped ones)")
     add_common_args(p)
     return p
 
@@ -209,7 +209,7 @@ def _main(argv: list[str] | None) -> int:
         p.error("no message given (pass TEXT, or '-' to read standard input)")
     if a.text.count("-") > 1:
         p.error("'-' (standard input) may be given only once")
-    if a.gl_iters < 1 or a.threads < 1:
+    if (a.gl_iters is not None and a.gl_iters < 1) or a.threads < 1:
         p.error("--gl-iters and --threads must be >= 1")
     a.profile = profiles.get(a.profile)
     if a.fec is None:

@@ -97,6 +97,8 @@ def griffin_lim(
     return istft(spec, cfg)
 
 
-def vocode(logmel: np.ndarray, n_iter: int = AUDIO.gl_iters, cfg: AudioConfig = AUDIO) -> np.ndarray:
-    """TTS mel (frames, n_mels) -> waveform, the transmitter's vocoder."""
-    return griffin_lim(mel_to_magnitude(logmel, cfg), n_iter=n_iter, cfg=cfg)
+def vocode(logmel: np.ndarray, n_iter: int | None = None, cfg: AudioConfig = AUDIO) -> np.ndarray:
+    """TTS mel (frames, n_mels) -> waveform, the transmitter's vocoder:
+    ``cfg``'s iteration count (unless ``n_iter``) and momentum."""
+    n = cfg.gl_iters if n_iter is None else int(n_iter)
+    return griffin_lim(mel_to_magnitude(logmel, cfg), n_iter=n, momentum=cfg.gl_momentum, cfg=cfg)

@@ -71,7 +71,7 @@ def frame_air_s(n_tokens: int, profile: profiles.Profile | None = None) -> float
     at ``profile`` (default: normal): lead, chirp, guard, tokens, tail."""
     prof = profiles.get(profile)
     chip = prof.frames_per_token * HOP
-    return (message_offset(prof.frame) + n_tokens * chip) / SR + prof.tail_s
+    return (message_offset(prof.frame) + n_tokens * chip) / SR + prof.frame.tail_s
 
 
 @dataclass(frozen=True)

@@ -3,12 +3,14 @@ a graph is tied to. Torch-free: the exporter writes with these definitions
 and the runtime reads with them (piper's voice.onnx.json, in spirit).
 
 A graph depends on some settings and not on others. The TTS graph emits mels
-of one front end, for at most ``max_tts_frames`` frames and
-``max_segment_tokens`` tokens; the ASR graph was trained on that front end,
-at one input level (``target_rms``) and on windows cut after one preamble and
-guard. Those keys must agree with the runtime (:data:`GRAPH_KEYS`); the
-others (Griffin-Lim iterations, fades, lead and tail silence, the detector's
-drift search) are the runtime's to choose.
+of one front end, with durations of one chip length (``chip_samples``), for
+at most ``max_tts_frames`` frames and ``max_segment_tokens`` tokens; the ASR
+graph was trained on that front end, at one input level (``target_rms``) and
+on windows cut after one preamble and guard. Those keys must agree with the
+runtime (:data:`GRAPH_KEYS`). The others (Griffin-Lim iterations and
+momentum, lead and tail silence, the detector's drift search) are the
+export's to choose: ``ModelBundle.audio`` / ``.frame`` carry them, and the
+Transmitter and Receiver run on them.
 """
 from __future__ import annotations
 
@@ -49,7 +51,7 @@ def asr_out_frames(time_stride: int) -> str:
     return f"(T - 1) // {int(time_stride)} + 1"
 
 GRAPH_KEYS: dict[str, tuple[str, ...]] = {
-    "audio": ("sample_rate", "n_fft", "hop", "n_mels", "f_min", "f_max", "target_rms"),
+    "audio": ("sample_rate", "n_fft", "hop", "n_mels", "f_min", "f_max", "target_rms", "chip_samples"),
     "frame": ("preamble_s", "preamble_f0", "preamble_f1", "guard_s", "max_tts_frames",
               "max_segment_tokens"),
 }

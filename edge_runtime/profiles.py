@@ -36,15 +36,22 @@ class Profile:
     length_scale: float     # TTS durations x this
     fec: int                # default FEC level (edge_runtime.framing.LEVELS)
     summary: str
-    # Silence around each segment. audio_io.play already pads 30 ms in front
-    # and the tail PortAudio drops, so the fast profile keeps only a margin.
-    lead_s: float = FRAME.lead_s
-    tail_s: float = FRAME.tail_s
+    # Silence around each segment, None: the frame's own (the manifest's, on
+    # a bundle). audio_io.play already pads 30 ms in front and the tail
+    # PortAudio drops, so the fast profile keeps only a margin.
+    lead_s: float | None = None
+    tail_s: float | None = None
+
+    def frame_on(self, base: FrameConfig) -> FrameConfig:
+        """The frame layout this profile speaks: ``base`` (a bundle's
+        ``frame``) with this profile's lead and tail where it sets them."""
+        return replace(base, lead_s=base.lead_s if self.lead_s is None else self.lead_s,
+                       tail_s=base.tail_s if self.tail_s is None else self.tail_s)
 
     @property
     def frame(self) -> FrameConfig:
-        """The frame layout this profile speaks (FRAME with its lead and tail)."""
-        return replace(FRAME, lead_s=self.lead_s, tail_s=self.tail_s)
+        """The frame layout this profile speaks on the runtime's FRAME."""
+        return self.frame_on(FRAME)
 
     @property
     def frames_per_token(self) -> int:

@@ -50,7 +50,7 @@ import numpy as np
 
 from . import align, framing, vocab
 from .auth import Key, ReplayGuard
-from .config import AUDIO, FRAME
+from .config import AUDIO, FRAME, FrameConfig
 from .expect import Expected, match as match_expected
 from .mel import logmel, normalize_rms
 from .preamble import DEFAULT_BLOCK, DEFAULT_THRESHOLD, MIN_SPACING_S, PreambleScanner, chirp
@@ -61,10 +61,10 @@ __all__ = ["Message", "Receiver", "max_window_samples"]
 
 SR = AUDIO.sample_rate
 HOP = AUDIO.hop
-def max_window_samples() -> int:
+def max_window_samples(frame: FrameConfig = FRAME) -> int:
     """Longest ASR window after a first token (receiver samples)."""
-    model = FRAME.max_tts_frames * HOP
-    return int(math.ceil(model * (1.0 + FRAME.max_drift))) + int(round(FRAME.tail_s * SR))
+    model = frame.max_tts_frames * HOP
+    return int(math.ceil(model * (1.0 + frame.max_drift))) + int(round(frame.tail_s * SR))
 
 
 @dataclass
@@ -225,6 +225,9 @@ class Receiver:
 
             bundle = ModelBundle.load(models_dir, threads=threads, roles=("asr",))
         self.bundle = bundle
+        # The bundle's manifest settings (lead and tail, the detector's drift
+        # search); a stand-in without them gets the runtime's.
+        self.frame: FrameConfig = getattr(bundle, "frame", FRAME)
         if int(sample_rate) <= 0:
             raise ValueError(f"sample_rate must be positive, got {sample_rate}")
         self.sample_rate = int(sample_rate)
@@ -232,7 +235,7 @@ class Receiver:
         self.threshold = float(threshold)
         self.early_step = max(HOP, int(round(early_step_s * SR)))
         self.min_invalid_tokens = int(min_invalid_tokens)
-        self.window = max_window_samples()
+        self.window = max_window_samples(self.frame)
         self.min_len = int(round(0.5 * SR))                  # shortest early window
         self.noise_len = int(round(0.2 * SR))                 # noise look-back before a chirp
         self.noise_guard = int(round(0.01 * SR))
@@ -251,8 +254,8 @@ class Receiver:
         # the default level first: most traffic uses it
         self.levels = tuple(sorted(dict.fromkeys(lv), key=lambda x: x != framing.DEFAULT_LEVEL))
         # ASR input cap (after undoing drift): the model window plus the tail
-        self.max_model_samples = FRAME.max_tts_frames * HOP + int(round(FRAME.tail_s * SR))
-        chirp_guard = len(chirp()) + int(round(FRAME.guard_s * SR))
+        self.max_model_samples = self.frame.max_tts_frames * HOP + int(round(self.frame.tail_s * SR))
+        chirp_guard = len(chirp(self.frame)) + int(round(self.frame.guard_s * SR))
         # chirp start -> detection reported: at most one scanner block + spacing + chirp.
         self.latency = DEFAULT_BLOCK + int(round(MIN_SPACING_S * SR)) + 2 * chirp_guard
         self.capacity = self.window + self.latency + self.noise_len + chirp_guard + SR
@@ -264,14 +267,14 @@ class Receiver:
         self._buf = np.zeros(0, np.float32)
         self._buf_start = 0            # absolute index of self._buf[0]
         self._end = 0                  # absolute index just past the last sample
-        self._scanner = PreambleScanner(threshold=self.threshold)
+        self._scanner = PreambleScanner(threshold=self.threshold, frame=self.frame)
         self._scan_offset = 0          # absolute index of the scanner's sample 0
         self._pending: list[_Pending] = []
         self.recent_chirps: deque[float] = deque(maxlen=16)   # chirp starts (stream s), newest last
         # stream time until which a message's next segment is still due (a
         # segment other than the last was decoded): tail + gap + lead + chirp
         self.more_until = -1.0
-        self.segment_gap_s = FRAME.tail_s + 0.5 + FRAME.lead_s + FRAME.preamble_s
+        self.segment_gap_s = self.frame.tail_s + 0.5 + self.frame.lead_s + self.frame.preamble_s
         # failed detections kept for soft combining with a retransmission (_combine)
         self._failed: deque[tuple[int, _Attempt]] = deque(maxlen=4)
         self.combine_s = float(combine_s)
@@ -363,7 +366,7 @@ class Receiver:
 
     # ------------------------------------------------------------------ internals
     def _restart_scanner(self) -> None:
-        self._scanner = PreambleScanner(threshold=self.threshold)
+        self._scanner = PreambleScanner(threshold=self.threshold, frame=self.frame)
         self._scan_offset = self._end
 
     def _feed16(self, x: np.ndarray) -> list[Message]:

@@ -15,7 +15,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from . import framing, profiles, vocab
-from .config import AUDIO
+from .config import AUDIO, FRAME
 from .griffinlim import vocode
 from .preamble import assemble
 from .seqstate import SeqStore
@@ -39,7 +39,11 @@ class Transmitter:
     ``bundle``: anything with ``tts_mel(ids) -> (T, 40) float32`` (a
     :class:`edge_runtime.inference.ModelBundle`, or a stand-in in tests); when
     omitted the ONNX models are loaded from ``models_dir`` (or $ARTOO_MODELS,
-    see :func:`edge_runtime.inference.resolve_models_dir`).
+    see :func:`edge_runtime.inference.resolve_models_dir`). The transmitter
+    runs on the bundle's ``audio`` and ``frame`` settings (its manifest's:
+    Griffin-Lim iterations and momentum, lead and tail silence); a stand-in
+    without them gets the runtime's (edge_runtime.config). ``gl_iters``
+    overrides the manifest's iteration count.
 
     ``profile``: the speaking rate, ``"fast"``, ``"normal"`` (default) or
     ``"robust"`` (:mod:`edge_runtime.profiles`); only one the bundle declares
@@ -54,7 +58,7 @@ class Transmitter:
     """
 
     def __init__(self, models_dir: str | None = None, bundle: Any = None,
-                 gl_iters: int = AUDIO.gl_iters, threads: int = 1, *, sender: int = 0,
+                 gl_iters: int | None = None, threads: int = 1, *, sender: int = 0,
                  fec: int | None = None, key: Any = None,
                  seq_store: SeqStore | None = None,
                  profile: str | profiles.Profile | None = None) -> None:
@@ -76,8 +80,10 @@ class Transmitter:
                 f"profile {self.profile.name}: the models in {where} decode {', '.join(known)} only; "
                 f"use models trained across the profiles (e.g. --models models/multirate) on every robot")
         self.bundle = bundle
-        self.gl_iters = int(gl_iters)
-        self.sample_rate = AUDIO.sample_rate
+        self.audio = getattr(bundle, "audio", AUDIO)
+        self.frame = getattr(bundle, "frame", FRAME)
+        self.gl_iters = self.audio.gl_iters if gl_iters is None else int(gl_iters)
+        self.sample_rate = self.audio.sample_rate
         self.sender = int(sender)
         self.fec = int(fec)
         self.key = key
@@ -89,13 +95,13 @@ class Transmitter:
         """TTS + Griffin-Lim for one framed segment, peak-normalised to 0.9."""
         mel = np.asarray(self.bundle.tts_mel([int(t) for t in seg_tokens],
                                              length_scale=self.profile.length_scale), np.float32)
-        if mel.ndim != 2 or mel.shape[1] != AUDIO.n_mels:
-            raise ValueError(f"TTS returned a mel of shape {mel.shape}, expected (T, {AUDIO.n_mels})")
-        return _peak_normalize(vocode(mel, n_iter=self.gl_iters))
+        if mel.ndim != 2 or mel.shape[1] != self.audio.n_mels:
+            raise ValueError(f"TTS returned a mel of shape {mel.shape}, expected (T, {self.audio.n_mels})")
+        return _peak_normalize(vocode(mel, n_iter=self.gl_iters, cfg=self.audio))
 
     def segment_audio(self, seg_tokens: Sequence[int]) -> np.ndarray:
         """One segment's complete transmission: lead, chirp, guard, tokens, tail."""
-        return assemble(self.token_audio(seg_tokens), self.profile.frame)
+        return assemble(self.token_audio(seg_tokens), self.profile.frame_on(self.frame), self.audio)
 
     # -- whole messages -----------------------------------------------------
     def segments(self, ids: Sequence[int], to: int | None = None,
