@@ -27,12 +27,20 @@ STYLE = {
 
 
 
-def _save(fig, path: Path) -> bool:
-    """Lay out, write and close a figure (every plot ends the same way)."""
+def _finish(fig, ax, path: Path, title: str, ylabel: str | None = None, which: str = "major",
+            grid_axis: str = "both", legend: dict | None = None) -> bool:
+    """The end every plot shares: y label, grid, legend, title, then save."""
+    if ylabel is not None:
+        ax.set_ylabel(ylabel)
+    ax.grid(axis=grid_axis, alpha=0.3, which=which)
+    if legend is not None:
+        ax.legend(**legend)
+    ax.set_title(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return True
+
 
 def _label(key: str) -> str:
     return ALL_SYSTEMS.get(key, (key,))[0]
@@ -62,12 +70,8 @@ def cer_vs_snr(results: dict, path: Path) -> bool:
         _line(ax, key, SNR_X, [_val(cells, c, "cer") for c in SNR_COLS])
     ax.set_xticks(SNR_X, ["-10", "-5", "0", "5", "10", "clean"])
     ax.set_xlabel("SNR (dB), mixed noise")
-    ax.set_ylabel("CER (%)")
     ax.set_ylim(bottom=0)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="upper right")
-    ax.set_title("Experiment 1: CER vs SNR")
-    return _save(fig, path)
+    return _finish(fig, ax, path, "Experiment 1: CER vs SNR", "CER (%)", legend=dict(fontsize=7, loc="upper right"))
 
 
 def channel_bars(results: dict, path: Path) -> bool:
@@ -88,11 +92,7 @@ def channel_bars(results: dict, path: Path) -> bool:
         ax.bar(x + (j - 0.5) * 0.38, [y if y is not None else 0 for y in ys], 0.38, color=color,
                label="TTS_WAV (co-trained)" if j == 0 else "PS_WAV (procedural)")
     ax.set_xticks(x, [r.replace("rir:rir_", "room: ").replace("_", " ") for r in rows], rotation=35, ha="right", fontsize=7)
-    ax.set_ylabel("CER (%)")
-    ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title("Experiment 6: channel effects")
-    return _save(fig, path)
+    return _finish(fig, ax, path, "Experiment 6: channel effects", "CER (%)", grid_axis="y", legend=dict(fontsize=8))
 
 
 def cer_vs_length(results: dict, path: Path) -> bool:
@@ -105,12 +105,9 @@ def cer_vs_length(results: dict, path: Path) -> bool:
         _line(ax, key, lens, [_val(cells, str(n), "cer") for n in lens])
     ax.set_xscale("log")
     ax.set_xlabel("message length (characters)")
-    ax.set_ylabel("CER (%), 5 dB")
     ax.set_ylim(bottom=0)
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7)
-    ax.set_title("Experiment 4: CER vs message length")
-    return _save(fig, path)
+    return _finish(fig, ax, path, "Experiment 4: CER vs message length", "CER (%), 5 dB", which="both",
+                   legend=dict(fontsize=7))
 
 
 def rate_vs_robustness(results: dict, path: Path) -> bool:
@@ -146,11 +143,9 @@ def rate_vs_robustness(results: dict, path: Path) -> bool:
         axis.set_minor_formatter(ScalarFormatter())
     ax.tick_params(axis="x", which="minor", labelsize=6)
     ax.set_xlabel("character rate (characters per second of audio)")
-    ax.set_ylabel("exact match (%)  (hollow: 0 dB, filled: 5 dB)")
     ax.set_ylim(-3, 112)
-    ax.grid(alpha=0.3, which="both")
-    ax.set_title("Experiment 8: rate against robustness")
-    return _save(fig, path)
+    return _finish(fig, ax, path, "Experiment 8: rate against robustness",
+                   "exact match (%)  (hollow: 0 dB, filled: 5 dB)", which="both")
 
 
 def make_all(results: dict, out: Path, meta: dict | None = None) -> list[tuple[str, str]]:
