@@ -16,7 +16,7 @@ power in the 16 kHz stream, :func:`exporter.channel.add_noise`):
   (the shipped models through the edge runtime, or --checkpoint) through its
   three paths. TTS_MEL has no waveform: the noise's mel power is added to the
   TTS mel power, log1p(expm1(M) + P_noise), at the same SNR definition
-  measured on mel power (:func:`mel_channel`).
+  measured on mel power (:func:`exporter.eval.channels.mel_channel`).
 * ``artoo_untrained``: the same architecture with random weights (TTS_WAV).
 * ``ps_detached``: the procedural synthesizer + the ASR trained on PS alone
   (--detached; ``detached_tts_mel`` / ``detached_tts_wav`` are its TTS, used
