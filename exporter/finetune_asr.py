@@ -24,14 +24,14 @@ from __future__ import annotations
 
 import argparse
 import copy
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 import json
 import logging
 import math
 import sys
 import time
 from pathlib import Path
-from typing import Sequence
+from typing import Iterator, Sequence, TextIO
 
 import numpy as np
 import torch
@@ -217,15 +217,47 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    a = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    torch.set_num_threads(max(1, a.threads))
-    torch.manual_seed(a.seed)
+# ----------------------------------------------------------------------------- setup
+@dataclass
+class FineTune:
+    """What a fine-tune run carries from step to step: the base checkpoint (the
+    frozen TTS and what every checkpoint copies), the adapted ASR with its
+    optimiser and schedule, and where the run stands (step, best mean CER)."""
+
+    base: dict
+    tts: TTS
+    asr: ASR
+    opt: torch.optim.Optimizer
+    sched: torch.optim.lr_scheduler.LambdaLR
+    step: int = 0
+    best: float = float("inf")
+
+
+def check_args(a: argparse.Namespace) -> int | None:
+    """Exit status 2 (with the reason on stderr) when the base checkpoint is missing; None if fine."""
     if not a.checkpoint.is_file():
         print(f"artoo-finetune-asr: checkpoint not found: {a.checkpoint}", file=sys.stderr)
         return 2
-    a.out.mkdir(parents=True, exist_ok=True)
+    return None
+
+
+def parse_fpts(a: argparse.Namespace) -> list[int] | None:
+    """--fpt as a list of positive frames-per-token; None (the reason on stderr) if it is not one."""
+    try:
+        fpts = [int(v) for v in a.fpt.split(",") if v.strip()]
+    except ValueError:
+        print(f"artoo-finetune-asr: --fpt: expected integers such as 3,6,9, got {a.fpt!r}", file=sys.stderr)
+        return None
+    if not fpts or min(fpts) < 1:
+        print(f"artoo-finetune-asr: --fpt: expected positive integers, got {a.fpt!r}", file=sys.stderr)
+        return None
+    return fpts
+
+
+def load_models(a: argparse.Namespace) -> tuple[dict, TTS, ASR, dict | None]:
+    """(base checkpoint, its frozen TTS, the ASR to adapt, OUT/last.pt when resuming).
+    The ASR starts from the base weights in the run's own shape: a resumed
+    run's stored asr_cfg wins over --time-stride, which wins over the base's."""
     base = torch.load(a.checkpoint, map_location="cpu", weights_only=False)
     tts = TTS(TTSConfig(**base["tts_cfg"]))
     tts.load_state_dict(base["tts"])
@@ -239,101 +271,175 @@ def main(argv: list[str] | None = None) -> int:
         asr_cfg = dict(resume_st.get("asr_cfg", asr_cfg))
     asr = ASR(ASRConfig(**asr_cfg))
     asr.load_state_dict(base["asr"])   # the stride changes no weight shape
-    try:
-        fpts = [int(v) for v in a.fpt.split(",") if v.strip()]
-    except ValueError:
-        print(f"artoo-finetune-asr: --fpt: expected integers such as 3,6,9, got {a.fpt!r}", file=sys.stderr)
-        return 2
-    if not fpts or min(fpts) < 1:
-        print(f"artoo-finetune-asr: --fpt: expected positive integers, got {a.fpt!r}", file=sys.stderr)
-        return 2
+    return base, tts, asr, resume_st
+
+
+def build_optimiser(a: argparse.Namespace, asr: ASR) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR]:
+    """AdamW at --lr with 100 warm-up steps, then a cosine to 0 at --steps."""
     opt = torch.optim.AdamW(asr.parameters(), lr=a.lr, weight_decay=1e-2)
     warm = 100
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: min(1.0, (s + 1) / warm) * 0.5 * (1 + math.cos(math.pi * min(1.0, s / max(1, a.steps)))))
-    step, best = 0, float("inf")
-    last = a.out / "last.pt"
-    if resume_st is not None:
-        st = resume_st
-        asr.load_state_dict(st["asr"])
-        opt.load_state_dict(st["finetune"]["opt"])
-        sched.load_state_dict(st["finetune"]["sched"])
-        step, best = st["finetune"]["step"], (float("inf") if a.reset_best else st["finetune"]["best"])
-        log.info("resumed at step %d (best %.3f)", step, best)
+    return opt, sched
 
-    corpus = build_corpus()
+
+def resume(a: argparse.Namespace, run: FineTune, st: dict) -> None:
+    """Restore the ASR, optimiser, schedule, step and best score from last.pt
+    (best forgotten with --reset-best, when the validation sets changed)."""
+    run.asr.load_state_dict(st["asr"])
+    run.opt.load_state_dict(st["finetune"]["opt"])
+    run.sched.load_state_dict(st["finetune"]["sched"])
+    run.step, run.best = st["finetune"]["step"], (float("inf") if a.reset_best else st["finetune"]["best"])
+    log.info("resumed at step %d (best %.3f)", run.step, run.best)
+
+
+# ----------------------------------------------------------------------------- data
+def training_cache(a: argparse.Namespace, tts: TTS, corpus: dict,
+                   fpts: list[int]) -> list[tuple[list[int], np.ndarray]]:
+    """The --cache training messages (corpus, then --random-frac random and
+    --doubled-frac doubled payloads) spoken once through the deployment path."""
     n_random = int(round(a.cache * a.random_frac))
     n_doubled = int(round(a.cache * a.doubled_frac))
     payloads = (corpus["train"][: a.cache - n_random - n_doubled] + random_payloads(n_random, a.seed)
                 + doubled_payloads(n_doubled, a.seed))
-    cache = token_audio_cache(tts, payloads, a.seed, not a.quiet, fpts)
+    return token_audio_cache(tts, payloads, a.seed, not a.quiet, fpts)
+
+
+def room_banks(a: argparse.Namespace) -> tuple[list[np.ndarray] | None, list[np.ndarray] | None]:
+    """(training, validation) image-source responses with --p-room, drawn from
+    different seeds so validation hears rooms training never did; (None, None) without."""
     rooms = val_rooms = None
     if a.p_room > 0:
         rooms = ch.shoebox_bank(a.rooms, a.seed, progress=not a.quiet)
         val_rooms = ch.shoebox_bank(16, a.seed + 500)
+    return rooms, val_rooms
+
+
+def build_validation(a: argparse.Namespace, tts: TTS, corpus: dict, fpts: list[int],
+                     val_rooms: list[np.ndarray] | None) -> dict[str, list[tuple[list[int], np.ndarray]]]:
+    """The fixed validation sets (validation_set): --val-size corpus, random and
+    doubled messages, the fast/slow sets when --fpt names several rates, the
+    room set with --p-room."""
     rates = {}
     if len(fpts) > 1:
         rates = {name: token_audio_cache(tts, corpus["val"][: a.val_size], a.seed + 3 + k, False, (f,))
                  for k, (name, (f, _)) in enumerate(RATE_CHANNELS.items())}
-    vset = validation_set(token_audio_cache(tts, corpus["val"][: a.val_size], a.seed + 1, False),
+    return validation_set(token_audio_cache(tts, corpus["val"][: a.val_size], a.seed + 1, False),
                           token_audio_cache(tts, random_payloads(a.val_size, a.seed + 1000), a.seed + 2, False),
                           token_audio_cache(tts, doubled_payloads(a.val_size, a.seed + 1000), a.seed + 5, False),
                           rate_caches=rates, rooms=val_rooms)
+
+
+def batch_stream(a: argparse.Namespace, cache: list, rooms: list[np.ndarray] | None, step: int) -> Iterator:
+    """Endless training batches, inline (--workers 0) or from worker processes;
+    seeded from seed + step, so a resumed run draws fresh ones."""
     data = Batches(cache, a.batch_size, a.seed + step, a.p_harsh, a.p_room, rooms)
-    it = iter(torch.utils.data.DataLoader(data, batch_size=None, num_workers=a.workers,
-                                          persistent_workers=a.workers > 0) if a.workers else data)
-    metrics = (a.out / "metrics.jsonl").open("a")
+    return iter(torch.utils.data.DataLoader(data, batch_size=None, num_workers=a.workers,
+                                            persistent_workers=a.workers > 0) if a.workers else data)
 
-    def checkpoint(path: Path, val: dict | None, resumable: bool) -> None:
-        st = copy.copy(base)
-        st["asr"] = asr.state_dict()
-        st["asr_cfg"] = asdict(asr.cfg)
-        st["finetune"] = dict(step=step, best=best, of=str(a.checkpoint), base_step=base.get("step"),
-                              args={k: str(v) for k, v in vars(a).items()}, val=val)
-        if isinstance(base.get("finetune"), dict):   # a fine-tune of a fine-tune: keep the chain
-            st["finetune"]["previous"] = {k: v for k, v in base["finetune"].items() if k not in ("opt", "sched")}
-        if resumable:   # best.pt is what ships: no optimiser state (it doubles the file)
-            st["finetune"].update(opt=opt.state_dict(), sched=sched.state_dict())
-        tmp = path.with_suffix(".tmp")
-        torch.save(st, tmp)
-        tmp.replace(path)
 
-    if step == 0:
-        v = validate(asr, vset)
+# ----------------------------------------------------------------------------- checkpoints and metrics
+def write_checkpoint(a: argparse.Namespace, run: FineTune, path: Path, val: dict | None, resumable: bool) -> None:
+    """A complete checkpoint for artoo-export: the base with the adapted ASR and
+    the run's record (the chain of earlier fine-tunes kept); with ``resumable``
+    also the optimiser and schedule. Written to a temporary file, then renamed."""
+    base = run.base
+    st = copy.copy(base)
+    st["asr"] = run.asr.state_dict()
+    st["asr_cfg"] = asdict(run.asr.cfg)
+    st["finetune"] = dict(step=run.step, best=run.best, of=str(a.checkpoint), base_step=base.get("step"),
+                          args={k: str(v) for k, v in vars(a).items()}, val=val)
+    if isinstance(base.get("finetune"), dict):   # a fine-tune of a fine-tune: keep the chain
+        st["finetune"]["previous"] = {k: v for k, v in base["finetune"].items() if k not in ("opt", "sched")}
+    if resumable:   # best.pt is what ships: no optimiser state (it doubles the file)
+        st["finetune"].update(opt=run.opt.state_dict(), sched=run.sched.state_dict())
+    tmp = path.with_suffix(".tmp")
+    torch.save(st, tmp)
+    tmp.replace(path)
+
+
+def print_progress(a: argparse.Namespace, step: int, losses: list[float], t0: float) -> None:
+    """The stderr progress line (every 20 steps unless --quiet): recent loss, pace, time left."""
+    rate = (time.time() - t0) / max(1, len(losses))
+    print(f"\r[finetune] step {step}/{a.steps} loss {np.mean(losses[-20:]):.3f} "
+          f"{rate:.2f} s/step, ~{(a.steps - step) * rate / 60:.0f} min left", end="", file=sys.stderr, flush=True)
+
+
+def record_step(a: argparse.Namespace, run: FineTune, vset: dict, metrics: TextIO, losses: list[float]) -> None:
+    """After a step: validate when due (best.pt if the mean CER improved),
+    append the metrics line every 20 steps and at validations, write last.pt when due."""
+    step = run.step
+    val = None
+    if step % a.val_every == 0 or step == a.steps:
+        val = validate(run.asr, vset)
+        if val["mean"] < run.best:
+            run.best = val["mean"]
+            write_checkpoint(a, run, a.out / "best.pt", val, resumable=False)
+        log.info("step %d val %s (best %.3f)", step, val, run.best)
+    if step % 20 == 0 or val is not None:
+        metrics.write(json.dumps({"step": step, "loss": round(float(np.mean(losses[-20:])), 4),
+                                  "lr": run.sched.get_last_lr()[0], **({"val": val} if val else {})}) + "\n")
+        metrics.flush()
+    if step % a.ckpt_every == 0 or step == a.steps:
+        write_checkpoint(a, run, a.out / "last.pt", val, resumable=True)
+
+
+# ----------------------------------------------------------------------------- main loop
+def train_step(run: FineTune, batch: tuple) -> float:
+    """One AdamW step of CTC on a batch (gradient norm clipped to 1); the loss."""
+    mel, mel_len, tok, tok_len = batch
+    loss = ctc(run.asr, mel, mel_len, tok, tok_len)
+    run.opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(run.asr.parameters(), 1.0)
+    run.opt.step()
+    run.sched.step()
+    run.step += 1
+    return loss.item()
+
+
+def train_loop(a: argparse.Namespace, run: FineTune, it: Iterator, vset: dict, metrics: TextIO) -> None:
+    """From run.step to --steps; a fresh run first records the base's validation as step 0."""
+    if run.step == 0:
+        v = validate(run.asr, vset)
         metrics.write(json.dumps({"step": 0, "val": v}) + "\n")
         metrics.flush()
         log.info("step 0 val %s", v)
     t0, losses = time.time(), []
-    asr.train()
-    while step < a.steps:
-        mel, mel_len, tok, tok_len = next(it)
-        loss = ctc(asr, mel, mel_len, tok, tok_len)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(asr.parameters(), 1.0)
-        opt.step()
-        sched.step()
-        step += 1
-        losses.append(loss.item())
-        if step % 20 == 0 and not a.quiet:
-            rate = (time.time() - t0) / max(1, len(losses))
-            print(f"\r[finetune] step {step}/{a.steps} loss {np.mean(losses[-20:]):.3f} "
-                  f"{rate:.2f} s/step, ~{(a.steps - step) * rate / 60:.0f} min left", end="", file=sys.stderr, flush=True)
-        val = None
-        if step % a.val_every == 0 or step == a.steps:
-            val = validate(asr, vset)
-            if val["mean"] < best:
-                best = val["mean"]
-                checkpoint(a.out / "best.pt", val, resumable=False)
-            log.info("step %d val %s (best %.3f)", step, val, best)
-        if step % 20 == 0 or val is not None:
-            metrics.write(json.dumps({"step": step, "loss": round(float(np.mean(losses[-20:])), 4),
-                                      "lr": sched.get_last_lr()[0], **({"val": val} if val else {})}) + "\n")
-            metrics.flush()
-        if step % a.ckpt_every == 0 or step == a.steps:
-            checkpoint(last, val, resumable=True)
+    run.asr.train()
+    while run.step < a.steps:
+        losses.append(train_step(run, next(it)))
+        if run.step % 20 == 0 and not a.quiet:
+            print_progress(a, run.step, losses, t0)
+        record_step(a, run, vset, metrics, losses)
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    torch.set_num_threads(max(1, a.threads))
+    torch.manual_seed(a.seed)
+    bad = check_args(a)
+    if bad is not None:
+        return bad
+    a.out.mkdir(parents=True, exist_ok=True)
+    base, tts, asr, resume_st = load_models(a)
+    fpts = parse_fpts(a)
+    if fpts is None:
+        return 2
+    run = FineTune(base, tts, asr, *build_optimiser(a, asr))
+    if resume_st is not None:
+        resume(a, run, resume_st)
+
+    corpus = build_corpus()
+    cache = training_cache(a, tts, corpus, fpts)
+    rooms, val_rooms = room_banks(a)
+    vset = build_validation(a, tts, corpus, fpts, val_rooms)
+    it = batch_stream(a, cache, rooms, run.step)
+    metrics = (a.out / "metrics.jsonl").open("a")
+    train_loop(a, run, it, vset, metrics)
     metrics.close()
-    log.info("done: best mean validation CER %.3f -> %s", best, a.out / "best.pt")
+    log.info("done: best mean validation CER %.3f -> %s", run.best, a.out / "best.pt")
     return 0
 
 
