@@ -45,6 +45,7 @@ def test_reference_and_transcript_meet():
         ("arm 1: <BWD> 1.6cm, then <STOP>", "Arm 1, command backward 1.6 CM, then command stop."),
         ("<WAIT><DROP> <FOLLOW>", "Command-wait, command drop, commands follow."),
         ("<R21><R4> x", "Command reserved twenty-one, command reserved 4 X."),
+        ("<R12> m <R17>", "Command-re-served, 12M, command re served 17."),   # "reserved" split in two
         ("job done, thank you.", "Job done. Thank you!"),
         ("<STATUS> r2: <OK>", "Command status R2, command OK."),
     ]

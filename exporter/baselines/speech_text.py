@@ -316,6 +316,17 @@ def _is_reserved_word(w: str) -> bool:
     return w == RESERVED_WORD or difflib.SequenceMatcher(None, w, RESERVED_WORD).ratio() >= 0.6
 
 
+def _reserved_words(words: list[str], i: int) -> int:
+    """How many words at ``words[i:]`` say "reserved": 1, or 2 when Whisper
+    split it ("re-served", "re served"), else 0."""
+    if i < len(words) and _is_reserved_word(words[i]):
+        return 1
+    if i + 1 < len(words) and words[i].isalpha() and words[i + 1].isalpha() and len(words[i]) <= 3 \
+            and _is_reserved_word(words[i] + words[i + 1]):
+        return 2
+    return 0
+
+
 def transcript_to_message(raw: str, max_words: Optional[int] = None) -> str:
     """Whisper's raw transcript -> normalised message text with command tokens."""
     words: list[str] = []
@@ -328,11 +339,12 @@ def transcript_to_message(raw: str, max_words: Optional[int] = None) -> str:
     i = 0
     while i < len(words):
         if words[i] in CARRIER_HEARD and i + 1 < len(words):
-            # command reserved <number>
-            if _is_reserved_word(words[i + 1]):
-                v, j = _number_value(words, i + 2)
-                if v is None and i + 2 < len(words) and words[i + 2].isdigit():
-                    v, j = words[i + 2], i + 3
+            # command reserved <number> ("re-served" arrives as two words)
+            k = _reserved_words(words, i + 1)
+            if k:
+                v, j = _number_value(words, i + 1 + k)
+                if v is None and i + 1 + k < len(words) and words[i + 1 + k].isdigit():
+                    v, j = words[i + 1 + k], i + 2 + k
                 if v is not None and v.isdigit() and int(v) < vocab.N_RESERVED:
                     out.append(f"<R{int(v)}>")
                     i = j
