@@ -108,11 +108,11 @@ class Robot:
 
 
 def make_robot(rid: int, bundle: Any, plan: list, reliable: bool, seed: int,
-               timing: LinkTiming) -> Robot:
+               timing: LinkTiming, ack_fec: int = framing.DEFAULT_LEVEL) -> Robot:
     tx = Transmitter(bundle=bundle, sender=rid, seq_store=SeqStore(persist=False, start=100 * rid))
     rx = Receiver(bundle=bundle, my_id=rid)
     core = LinkCore(tx, rx, ack=reliable, retries=3 if reliable else 0, timing=timing,
-                    seed=seed * 1000 + rid)
+                    seed=seed * 1000 + rid, ack_fec=ack_fec)
     return Robot(rid, core, list(plan), reliable)
 
 
@@ -281,7 +281,7 @@ def plans(n_robots: int, per_pair: int, seed: int) -> dict[int, list[tuple[int, 
 
 
 def run(scenario: str, bundle: Any, snr_db: float | None, per_pair: int, seed: int,
-        timing: LinkTiming, progress: bool = True) -> dict:
+        timing: LinkTiming, progress: bool = True, ack_fec: int = framing.DEFAULT_LEVEL) -> dict:
     rms = noise_rms_for(bundle, snr_db)
     if scenario == "quiet":
         from exporter.corpus import random_payload
@@ -292,8 +292,8 @@ def run(scenario: str, bundle: Any, snr_db: float | None, per_pair: int, seed: i
             p = random_payload(rng)
             if len(p) == 10:
                 msgs.append((2, p))
-        robots = [make_robot(1, bundle, msgs, True, seed, timing),
-                  make_robot(2, bundle, [], True, seed, timing)]
+        robots = [make_robot(1, bundle, msgs, True, seed, timing, ack_fec),
+                  make_robot(2, bundle, [], True, seed, timing, ack_fec)]
         robots[0].gap_s = 3.0     # a command now and then: the air is idle when each is sent
         air = Air(150.0, 0.0, seed)
         sim_s = simulate(robots, air, 140.0, progress)
@@ -304,7 +304,7 @@ def run(scenario: str, bundle: Any, snr_db: float | None, per_pair: int, seed: i
     else:
         reliable = scenario == "reliable"
         pl = plans(3, per_pair, seed)
-        robots = [make_robot(i, bundle, pl[i], reliable, seed, timing) for i in pl]
+        robots = [make_robot(i, bundle, pl[i], reliable, seed, timing, ack_fec) for i in pl]
         n = sum(len(p) for p in pl.values())
         air = Air(60.0 + 20.0 * n, rms, seed)
         sim_s = simulate(robots, air, 60.0 + 20.0 * n - 5, progress)
@@ -347,6 +347,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--per-pair", type=int, default=10, help="messages per ordered robot pair (default 10)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--models", default=None)
+    p.add_argument("--ack-fec", type=int, choices=framing.LEVELS, default=framing.DEFAULT_LEVEL,
+                   help=f"FEC level of the ACK frames (default {framing.DEFAULT_LEVEL}, LinkCore's)")
     p.add_argument("--json", metavar="FILE")
     a = p.parse_args(argv)
     bundle = load_bundle(a.models)
@@ -355,7 +357,8 @@ def main(argv: list[str] | None = None) -> int:
     out = []
     for s in scen:
         t0 = time.perf_counter()
-        r = run(s, bundle, a.snr_db, a.per_pair, a.seed, timing)
+        r = run(s, bundle, a.snr_db, a.per_pair, a.seed, timing, ack_fec=a.ack_fec)
+        r["ack_fec"] = a.ack_fec
         r["wall_s"] = time.perf_counter() - t0
         print(format_result(r), flush=True)
         out.append(r)
