@@ -163,21 +163,27 @@ def test_live_tx_rx_processes():
             if line is not None:
                 err_lines.append(line)
         time.sleep(2.0)                         # a monitor's first callback can take ~2 s
-        tx = subprocess.run([sys.executable, "-m", "edge_runtime.cli_tx", "--device", "sink", "-v", "<STOP> go"],
-                            cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
-        assert tx.returncode == 0, tx.stderr
-        t_sent = time.monotonic()
         got = None
-        while got is None and time.monotonic() - t_sent < 10.0:
-            try:
-                line = out_q.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            if line is None:
+        # One resend, only when artoo-tx itself reports an output underflow:
+        # the host's audio starved the playback (seen under CI load) and the
+        # air carried a damaged frame; that is not the loop under test.
+        for attempt in range(2):
+            tx = subprocess.run([sys.executable, "-m", "edge_runtime.cli_tx", "--device", "sink", "-v", "<STOP> go"],
+                                cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
+            assert tx.returncode == 0, tx.stderr
+            t_sent = time.monotonic()
+            while got is None and time.monotonic() - t_sent < 10.0:
+                try:
+                    line = out_q.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                if line is None:
+                    break
+                m = json.loads(line)
+                if m["valid"]:
+                    got = m
+            if got is not None or "underflow" not in tx.stderr:
                 break
-            m = json.loads(line)
-            if m["valid"]:
-                got = m
         while True:
             try:
                 line = err_q.get_nowait()
