@@ -555,29 +555,36 @@ class Receiver:
     def _decode(self, p: _Pending, n: int, shift: int = 0) -> _Attempt:
         self.stats["decodes"] += 1
         start = p.token_start + shift
-        x = self._slice(start, start + n)
+        lp, n_real = self._asr(self._slice(start, start + n), p.drift, start)
+        if lp is None:
+            return _Attempt([], [], None, start, n, shift=shift)
+        return self._read(p, lp, lp.argmax(axis=1), n_real, n, shift)
+
+    def _asr(self, x: np.ndarray, drift: float, start: int) -> tuple[np.ndarray | None, int]:
+        """CTC log-posteriors of the window ``x`` (receiver samples from
+        ``start``, resampled by the detection's ``drift``), and the receiver
+        samples they span; (None, 0) for a window too short or a model failure."""
         n_real = len(x)
         ratio = 1.0
-        if abs(p.drift) > 1e-3 and n_real > 1:
-            ratio = 1.0 + p.drift
+        if abs(drift) > 1e-3 and n_real > 1:
+            ratio = 1.0 + drift
             m = int(round(n_real / ratio))
             pos = np.arange(m, dtype=np.float64) * ratio
             x = np.interp(pos, np.arange(n_real, dtype=np.float64), x).astype(np.float32)
         if len(x) > self.max_model_samples:   # never longer than the model's window + tail
             x = x[: self.max_model_samples]
             n_real = min(n_real, int(round(len(x) * ratio)))
-        empty = _Attempt([], [], None, start, n, shift=shift)
         if len(x) < HOP * 4:
-            return empty
+            return None, 0
         try:
             lp = np.asarray(self.bundle.asr_logits(logmel(normalize_rms(x))), np.float32)
         except Exception as e:  # a model failure must not stop the stream
             log.warning("ASR failed on the window at %.2f s: %s", start / SR, e)
-            return empty
+            return None, 0
         if lp.ndim != 2 or lp.shape[0] == 0:
-            return empty
-        lp = align.log_softmax(lp)   # a no-op for the bundle's log-probs; stand-ins may return logits
-        return self._read(p, lp, lp.argmax(axis=1), n_real, n, shift)
+            return None, 0
+        # a no-op for the bundle's log-probs; stand-ins may return logits
+        return align.log_softmax(lp), n_real
 
     def _match(self, p: _Pending, att: _Attempt) -> _Attempt:
         """``att`` as the expected frame it matches, if any (module expect)."""
