@@ -488,7 +488,8 @@ class Score:
 
 
 def score(sent: Sequence[Sent], received: Iterable[Received], tol_s: float = MATCH_TOL_S) -> Score:
-    """Match valid messages to sent ones by text, then by chirp time."""
+    """Match valid messages to sent ones by text, then by time (the message's
+    start within ``tol_s`` of the transmission's air span)."""
     sc = Score(n=len(sent))
     by_text: dict[str, list[int]] = {}
     for i, s in enumerate(sent):
@@ -503,8 +504,13 @@ def score(sent: Sequence[Sent], received: Iterable[Received], tol_s: float = MAT
             sc.wrong_valid += 1
             sc.wrong.append(r.text)
             continue
-        i = min(cands, key=lambda j: abs(sent[j].chirp_s - r.start_s))
-        if abs(sent[i].chirp_s - r.start_s) > tol_s:
+        # a message may be read from any of its copies (robust profile): the
+        # distance is to the transmission's air span, first chirp to last token
+        def off(j: int) -> float:
+            return max(sent[j].chirp_s - r.start_s, r.start_s - sent[j].end_s, 0.0)
+
+        i = min(cands, key=off)
+        if off(i) > tol_s:
             sc.misplaced += 1
             continue
         if i in got:

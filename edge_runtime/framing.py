@@ -124,7 +124,8 @@ EARLY_ATTEMPTS = 8
 FINAL_WINDOWS = 3
 LENGTH_OFFSETS = (0, -1, 1)
 LENGTH_CANDIDATES = 3     # words per length m +- 1 (receiver._length_candidates)
-COMBINE_WINDOWS = 2       # failed detections combined with an earlier failed copy (receiver._combine)
+COMBINE_WINDOWS = 2       # earlier failed detections a failed one is combined with (receiver._combine)
+COMBINED_READS = 3        # ... each alone, then both together: full-schedule reads per failed detection
 
 
 class FrameError(ValueError):
@@ -223,9 +224,9 @@ def false_accept_bound(levels: Sequence[int] = LEVELS) -> float:
             worst_final = max(worst_final, sum(ball_fraction(n, r, c, e) for e in erasure_steps(c)))
         total += EARLY_ATTEMPTS * worst_early
         words = 1 + (len(LENGTH_OFFSETS) - 1) * LENGTH_CANDIDATES
-        total += (FINAL_WINDOWS + COMBINE_WINDOWS) * words * worst_final
+        total += (FINAL_WINDOWS + COMBINED_READS) * words * worst_final
         # open-ended spans: every shorter codeword length, greedy (receiver._decode_span)
-        total += (FINAL_WINDOWS + COMBINE_WINDOWS) * len(DATA_LENGTH[lv]) * worst_early
+        total += (FINAL_WINDOWS + COMBINED_READS) * len(DATA_LENGTH[lv]) * worst_early
     return total
 
 

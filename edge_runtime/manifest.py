@@ -20,6 +20,7 @@ from typing import Any
 
 from .config import AUDIO, FRAME
 from .errors import one_line
+from .profiles import PROFILES
 from .vocab import TOKENS, VOCAB_SIZE
 
 MANIFEST = "artoo.json"
@@ -41,9 +42,13 @@ GRAPH_IO: dict[str, dict[str, Any]] = {
 
 def decodable_profiles(manifest: dict[str, Any]) -> tuple[str, ...]:
     """The speaking-rate profiles (edge_runtime.profiles) the manifest's
-    receiver reads; a manifest without the key predates them: normal only."""
+    receiver reads: those it lists, and any profile at the chip of one it
+    lists (an ASR reads chips, not names: robust's copies are normal chips).
+    A manifest without the key predates the profiles: normal only."""
     got = manifest.get("profiles")
-    return tuple(got) if isinstance(got, list) and got else ("normal",)
+    names = set(got) if isinstance(got, list) and got else {"normal"}
+    chips = {p.frames_per_token for n, p in PROFILES.items() if n in names}
+    return tuple(n for n, p in PROFILES.items() if n in names or p.frames_per_token in chips)
 
 
 def asr_out_frames(time_stride: int) -> str:

@@ -2,25 +2,32 @@
 offers normal / fast / fastest.
 
 A profile scales the TTS's token durations (``length_scale``, piper's
-convention: above 1 is slower) and picks the default FEC level. The receiver
-is told nothing and the framing carries nothing profile-specific, but an ASR
-reads only the chips it was trained on: the export says which profiles
-(``artoo.json`` "profiles"). The default models decode ``normal``;
-``models/multirate`` (20 ms CTC frames, so even the 30 ms chip gets 1.5
-frames a token) decodes all three.
+convention: above 1 is slower), picks the default FEC level, and says how
+many times each segment is spoken (``copies``). The receiver is told nothing
+and the framing carries nothing profile-specific, but an ASR reads only the
+chips it was trained on: the export says which profiles (``artoo.json``
+"profiles"), and a profile at the chip of a listed one reads as well
+(edge_runtime.manifest.decodable_profiles). The default models decode
+``normal`` and ``robust``; ``models/multirate`` (20 ms CTC frames, so even
+the 30 ms chip gets 1.5 frames a token) decodes all three.
 
-=======  =====  ===========  ======  =================================================
-profile  chip   length_scale  --fec  for
-=======  =====  ===========  ======  =================================================
-fast     30 ms  0.5          1       short range, quiet rooms: the most symbols a second
-                                     (and 50 / 80 ms of lead / tail silence, not 100 / 150)
-normal   60 ms  1.0          2       the default: rooms, noise down to about -5 dB
-robust   90 ms  1.5          2       far rooms, long reverb, loud noise: more energy a token
-=======  =====  ===========  ======  =================================================
+=======  =====  ===========  ======  ======  ================================================
+profile  chip   length_scale  --fec  copies  for
+=======  =====  ===========  ======  ======  ================================================
+fast     30 ms  0.5          1       1       short range, quiet rooms: the most symbols a second
+                                             (and 50 / 80 ms of lead / tail silence, not 100 / 150)
+normal   60 ms  1.0          2       1       the default: rooms, noise down to about -5 dB
+robust   60 ms  1.0          2       3       loud noise (-10 dB), long reverb, far rooms
+=======  =====  ===========  ======  ======  ================================================
 
-A longer chip leaves fewer tokens in the model's 3 s window, so a robust
-segment holds at most 31 tokens (``max_segment_tokens``) and longer messages
-take more segments.
+Robust speaks every segment three times in a row, ``COPY_GAP_S`` apart, at
+a third of normal's rate. A receiver that fails a copy keeps its audio and
+averages it, aligned to the sample, with the next copies
+(Receiver._combine): three copies read like one at +4.8 dB. Its first
+design, 90 ms chips, delivered less than normal does at -10 dB and under
+long reverb (docs/profiles.md): a longer chip puts little more energy in a
+token than the ASR already integrates, and leaves fewer tokens in the
+model's 3 s window.
 """
 from __future__ import annotations
 
@@ -41,6 +48,7 @@ class Profile:
     # PortAudio drops, so the fast profile keeps only a margin.
     lead_s: float | None = None
     tail_s: float | None = None
+    copies: int = 1         # every segment spoken this many times in a row
 
     def frame_on(self, base: FrameConfig) -> FrameConfig:
         """The frame layout this profile speaks: ``base`` (a bundle's
@@ -72,10 +80,14 @@ PROFILES: dict[str, Profile] = {
         Profile("fast", 0.5, 1, "30 ms chips, light FEC: short range and quiet rooms",
                 lead_s=0.05, tail_s=0.08),
         Profile("normal", 1.0, 2, "60 ms chips, default FEC: rooms and everyday noise"),
-        Profile("robust", 1.5, 2, "90 ms chips: far rooms, long reverb, loud noise"),
+        Profile("robust", 1.0, 2, "60 ms chips, every segment three times: loud noise, long reverb, far rooms",
+                copies=3),
     )
 }
 DEFAULT_PROFILE = "normal"
+# Silence between the copies of a segment (each copy has its own lead, chirp
+# and tail): the receiver finalises one copy before the next one's chirp.
+COPY_GAP_S = 0.1
 
 
 class ProfileError(ValueError):

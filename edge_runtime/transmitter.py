@@ -137,13 +137,22 @@ class Transmitter:
         return self.segments_audio(segs, gap_s)
 
     def segments_audio(self, segs: Sequence[Sequence[int]], gap_s: float = 0.3) -> np.ndarray:
+        """Every segment's transmission, ``gap_s`` of silence between segments;
+        a profile with ``copies`` > 1 speaks each segment that many times,
+        ``profiles.COPY_GAP_S`` apart (the receiver averages failed copies)."""
         gap = np.zeros(int(round(gap_s * self.sample_rate)), np.float32)
+        copy_gap = np.zeros(int(round(profiles.COPY_GAP_S * self.sample_rate)), np.float32)
         parts: list[np.ndarray] = []
         for k, seg in enumerate(segs):
             if k:
                 parts.append(gap)
-            parts.append(self.segment_audio(seg))
-        log.debug("%d segment(s), %.2f s", len(segs), sum(len(p) for p in parts) / self.sample_rate)
+            one = self.segment_audio(seg)
+            for c in range(self.profile.copies):
+                if c:
+                    parts.append(copy_gap)
+                parts.append(one)
+        log.debug("%d segment(s) x %d, %.2f s", len(segs), self.profile.copies,
+                  sum(len(p) for p in parts) / self.sample_rate)
         return np.concatenate(parts).astype(np.float32)
 
     def synthesize(self, text: str, gap_s: float = 0.3, to: int | None = None) -> np.ndarray:

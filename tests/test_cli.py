@@ -83,7 +83,6 @@ def test_help(mod):
     (["--id", "64", "hi"], ["--id"]),
     (["--fec", "4", "hi"], ["--fec"]),
     (["--profile", "fastest", "hi"], ["--profile", "fast", "normal", "robust"]),
-    (["--profile", "robust", "--fec", "3", "a" * 20], ["leaves no payload", "faster profile"]),
     (["--key", "/no/such/key", "hi"], ["cannot read key file"]),
     (["x" * 2000], ["too long", "at most"]),
     (["<FOO> go"], ["unknown command: <FOO>", "nearest: <FOLLOW>"]),

@@ -24,13 +24,14 @@ PAYLOAD = sorted(framing.PAYLOAD_IDS)
 def test_table():
     fast, normal, robust = (profiles.get(n) for n in ("fast", "normal", "robust"))
     assert profiles.get() is normal and profiles.get(None) is normal
-    assert [p.frames_per_token for p in (fast, normal, robust)] == [3, 6, 9]
+    assert [p.frames_per_token for p in (fast, normal, robust)] == [3, 6, 6]
+    assert [p.copies for p in (fast, normal, robust)] == [1, 1, 3]
     assert normal.frames_per_token == AUDIO.frames_per_token     # normal is the shipped chip
     assert normal.frame == FRAME and normal.max_segment_tokens == FRAME.max_segment_tokens
     for p in (fast, normal, robust):
         # the longest segment fits the model window at this chip
         assert p.max_segment_tokens * p.frames_per_token <= FRAME.max_tts_frames
-    assert robust.max_segment_tokens < FRAME.max_segment_tokens
+    assert robust.max_segment_tokens == FRAME.max_segment_tokens
     assert fast.frame.lead_s < FRAME.lead_s and fast.frame.tail_s < FRAME.tail_s
 
 
@@ -44,7 +45,7 @@ def test_unknown_profile_names_the_nearest():
 @pytest.mark.parametrize("level", framing.LEVELS)
 def test_segments_respect_the_profile_cap(level):
     rnd = random.Random(level)
-    cap = profiles.get("robust").max_segment_tokens
+    cap = 31      # a receiver window shorter than the frame's 48 tokens (a longer chip's)
     for n in (1, 5, 14, 40, 120):
         ids = [rnd.choice(PAYLOAD) for _ in range(n)]
         try:
@@ -105,11 +106,13 @@ def test_models_declare_the_profiles_they_decode(bundle):
     from edge_runtime.inference import ModelBundle
 
     default = ModelBundle.load(str(REPO / "models"), roles=("tts",))
-    assert default.profiles == ("normal",) and bundle.profiles == ("fast", "normal", "robust")
+    # robust speaks normal chips (three copies): the default receiver reads it
+    assert default.profiles == ("normal", "robust") and bundle.profiles == ("fast", "normal", "robust")
     assert default.manifest["models"]["asr"]["time_stride"] == 4
     assert bundle.manifest["models"]["asr"]["time_stride"] == 2
     Transmitter(bundle=default)                                  # normal: fine
-    with pytest.raises(profiles.ProfileError, match="decode normal only.*models/multirate"):
+    Transmitter(bundle=default, profile="robust")
+    with pytest.raises(profiles.ProfileError, match="decode normal, robust only.*models/multirate"):
         Transmitter(bundle=default, profile="fast")
 
 
@@ -171,5 +174,54 @@ def test_artoo_tx_refuses_a_profile_its_models_cannot_decode(tmp_path):
                         "--out", str(tmp_path / "x.wav"), "go"], capture_output=True, text=True,
                        cwd=str(REPO), env={"PATH": "/usr/bin:/bin", "ARTOO_STATE_DIR": str(tmp_path)})
     assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
-    assert "profile fast" in r.stderr and "decode normal only" in r.stderr
+    assert "profile fast" in r.stderr and "decode normal, robust only" in r.stderr
     assert not (tmp_path / "x.wav").exists()
+
+
+def test_coherent_mean_aligns_copies_to_the_sample():
+    """Copies that disagree by a few samples are shifted onto the current one
+    before averaging: three copies in independent noise gain ~4.8 dB."""
+    from edge_runtime.receiver import _coherent_mean
+
+    rng = np.random.default_rng(0)
+    sig = rng.standard_normal(24_000).astype(np.float32)
+    n = 20_000
+
+    def copy(shift: int) -> np.ndarray:            # the signal, starting ``shift`` samples late
+        x = np.roll(sig, shift)[:n]
+        return (x + 2.0 * rng.standard_normal(n)).astype(np.float32)   # SNR -6 dB
+
+    def snr_db(x: np.ndarray) -> float:
+        ref = sig[:n]
+        g = float(np.dot(x, ref) / np.dot(ref, ref))
+        return 10 * np.log10(np.sum((g * ref) ** 2) / np.sum((x - g * ref) ** 2))
+
+    cur = copy(0)
+    mean = _coherent_mean([copy(7), copy(-12)], cur)
+    assert mean.shape == cur.shape
+    assert snr_db(mean) - snr_db(cur) == pytest.approx(10 * np.log10(3), abs=0.5)
+    # without the alignment the copies would not add up
+    naive = (cur + copy(7) + copy(-12)) / 3
+    assert snr_db(naive) < snr_db(cur) + 1.0
+
+
+@needs_models
+@pytest.mark.parametrize("seed", [0, 1])
+def test_robust_is_delivered_once_from_its_copies_at_minus_11_db(seed):
+    """At -11 dB (mixed noise) no single copy decodes; the receiver averages
+    the failed copies and delivers the message once."""
+    from edge_runtime import Receiver, Transmitter
+    from edge_runtime.inference import ModelBundle
+    from exporter import channel as ch
+
+    bundle = ModelBundle.load(str(REPO / "models"))
+    got = {}
+    for name in ("normal", "robust"):
+        tx = Transmitter(bundle=bundle, profile=name, sender=5, seq_store=SeqStore(persist=False, start=0))
+        wav = np.concatenate([silence(0.5), tx.synthesize("<GOTO> bay 3"), silence(1.5)])
+        noise = ch.colored_noise(len(wav), "mixed", np.random.default_rng(seed))
+        x = (wav + noise * np.float32(np.sqrt(ch.active_power(wav) / 10 ** (-11 / 10)))).astype(np.float32)
+        rx = Receiver(bundle=bundle)
+        got[name] = ([m.text for m in feed_all(rx, x) if m.valid], rx.stats["combined"])
+    assert got["normal"] == ([], 0)
+    assert got["robust"] == (["<GOTO> bay 3"], 1)
