@@ -62,8 +62,9 @@ candidate, and every error the decoder may correct instead of an erasure
 divides that by about 128 / n. The receiver's whole schedule per detection
 (levels x candidate words x erasure counts x windows, all counted by
 :func:`false_accept_bound`: the greedy, erasure and length candidates of up
-to 3 final windows and 2 soft-combined ones, plus every shorter codeword
-prefix of each) sums to 6.0e-7 wrong-valid segments per detection, under the
+to 3 final windows and 3 combined ones (a failed copy averaged with each of
+the two newest earlier failed ones, and with both), plus every shorter
+codeword prefix of each) sums to 7.2e-7 wrong-valid segments per detection, under the
 1e-6 target, before the structural
 checks (header digit ranges: 1/8; speakable parity; dest filter) that reject
 most of the remaining words. A segmented message additionally needs its

@@ -505,8 +505,13 @@ class LinkCore:
                 self.stats["delivered"] += 1
             if to_us and self.ack_enabled and (m.valid or m.reason in ("duplicate", "replay")):
                 auth = self.tx.key is not None   # with a key only verified messages get here
-                if not any(j.to == m.sender and j.seq == m.seq for j in self.acks):
+                job = next((j for j in self.acks if j.to == m.sender and j.seq == m.seq), None)
+                if job is None:
                     self.acks.append(_AckJob(m.sender, int(m.seq), auth, now + self.t.ack_stale_s))
+                else:
+                    # another copy (a robust profile's next one, or a retry):
+                    # the sender is still talking, so the owed ACK is not stale
+                    job.due_s = max(job.due_s, now + self.t.ack_stale_s)
         return delivered
 
     def _on_ack(self, sender: int, seq: int, now: float) -> None:

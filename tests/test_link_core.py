@@ -142,3 +142,22 @@ def test_nav_keeps_the_air_for_a_third_robots_ack(bundle):
     assert with_nav >= end1 + nav
     end0, without = run(LinkTiming(nav_s=0.0))    # the same backoff draw, no reservation
     assert end0 == end1 and with_nav - without >= nav - 0.2
+
+
+def test_robust_send_is_acknowledged_after_its_last_copy(bundle):
+    """A robust frame is spoken three times: the receiver decodes the first
+    copy, hears the other two as duplicates, and its owed ACK stays due
+    until the air frees (each copy refreshes it), so one try is enough."""
+    from edge_runtime import profiles
+
+    rs = robots(bundle, [(2, vocab.encode("<GOTO> bay 3"))])
+    rs[0].core.tx.profile = profiles.get("robust")
+    air = bl.Air(40.0, 0.0, 0)
+    bl.simulate(rs, air, 35.0, progress=False)
+    out = rs[0].sent[0]
+    assert out.state == "acknowledged" and out.tries == 1
+    assert [m.text for _, m in rs[1].got] == ["<GOTO> bay 3"]
+    assert rs[1].core.rx.stats["duplicates"] == 2 and rs[1].core.stats["acks_stale"] == 0
+    ack = next(o for o in air.on_air if o.kind == "ack")
+    data = next(o for o in air.on_air if o.kind == "data")
+    assert ack.start >= data.start + len(data.audio) - bl.TAIL     # after the last copy
