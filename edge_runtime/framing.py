@@ -71,7 +71,7 @@ most of the remaining words. A segmented message additionally needs its
 CRC-16 (2^-16) over the reassembled message; an authenticated one its tag
 (2^-36 against forgery). A robot waiting for an ACK also matches the one
 ACK frame it expects (:mod:`edge_runtime.expect`), which adds at most
-``expect.false_match_bound(9)`` = 1.1e-8 per detection while it waits (7 of
+``expect.false_match_bound(9)`` = 1.4e-8 per detection while it waits (7 of
 9 check symbols, each taken to coincide with probability 1/32).
 ``tests/test_framing.py`` checks the formula against
 a Monte-Carlo run at a reduced check count, and ``benchmarks/false_accept.py``

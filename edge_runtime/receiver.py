@@ -167,26 +167,53 @@ def _margins(lp: np.ndarray, frames: np.ndarray, labels: Sequence[int]) -> np.nd
 
 
 ALIGN_LAG = 48   # samples: how far two copies' detected token starts may disagree
+ALIGN_SPAN = 1 << 15   # samples (2 s) of each window the correlation looks at
+ALIGN_SKIP = 6400      # samples (0.4 s: SOS and the header) the score leaves out
+DECODED_MATCH = 10.0   # _align score above which a window is taken for a copy of a decoded one
+
+
+def _align(cur: np.ndarray, x: np.ndarray, max_lag: int = ALIGN_LAG) -> tuple[int, float]:
+    """(lag, score): ``cur[t] ~ x[t - lag]`` at the peak of the phase-only
+    (PHAT) cross-correlation in the token band within +-``max_lag``, and that
+    peak over the spread of the correlation far from it (about 3 for
+    unrelated noise). Whitening matters: plain correlation is dominated by
+    low-frequency noise. The first ``ALIGN_SKIP`` samples are left out: the
+    SOS and header tokens of one sender's frames are the same audio. Measured
+    on 10 message pairs, both copies at -7.5 dB: copies 13.6-31.5, different
+    frames (and ACKs of other seqs) at most 6.0; both at -10 dB: 10.6-22.4
+    and 3.8."""
+    m = min(len(x), len(cur), ALIGN_SPAN)
+    skip = ALIGN_SKIP if m >= 2 * ALIGN_SKIP else 0
+    a, b = cur[skip:m], x[skip:m]
+    m -= skip
+    if m < HOP * 4:
+        return 0, 0.0
+    nfft = 1 << int(np.ceil(np.log2(2 * m + 1)))
+    cross = np.fft.rfft(a, nfft) * np.conj(np.fft.rfft(b, nfft))
+    f = np.fft.rfftfreq(nfft, 1.0 / SR)
+    cross = np.where((f > 300.0) & (f < 4000.0), cross / (np.abs(cross) + 1e-20), 0.0)
+    xc = np.fft.irfft(cross, nfft)
+    lags = np.r_[xc[: max_lag + 1], xc[-max_lag:]]
+    k = int(np.argmax(lags))
+    lag = k if k <= max_lag else k - len(lags)
+    far = np.r_[xc[4 * max_lag: m // 2], xc[-(m // 2): -4 * max_lag]]
+    spread = float(np.std(far)) if far.size else 0.0
+    return lag, float(lags[k]) / spread if spread > 0 else 0.0
 
 
 def _coherent_mean(olds: list[np.ndarray], cur: np.ndarray, max_lag: int = ALIGN_LAG) -> np.ndarray:
     """Sample-aligned mean of identical transmissions heard in independent
-    noise (each old copy shifted to ``cur`` by its cross-correlation peak
-    within +-``max_lag``): the signal adds in phase, the noise does not, so k
-    copies read like one at +10 log10(k) dB."""
+    noise (each old copy shifted onto ``cur`` by :func:`_align`): the signal
+    adds in phase, the noise does not, so k copies read like one at
+    +10 log10(k) dB."""
     n = len(cur)
     acc = cur.astype(np.float64).copy()
     cnt = np.ones(n)
-    nfft = 1 << int(np.ceil(np.log2(2 * n + 1)))
-    fc = np.fft.rfft(cur, nfft)
     for x in olds:
         m = min(len(x), n)
         if m < HOP * 4:
             continue
-        xc = np.fft.irfft(fc * np.conj(np.fft.rfft(x[:m], nfft)), nfft)
-        lags = np.r_[xc[: max_lag + 1], xc[-max_lag:]]
-        k = int(np.argmax(lags))
-        lag = k if k <= max_lag else k - len(lags)   # cur[t] ~ x[t - lag]
+        lag, _ = _align(cur, x, max_lag)
         lo, hi = max(0, lag), min(n, m + lag)
         acc[lo:hi] += x[lo - lag: hi - lag]
         cnt[lo:hi] += 1
@@ -304,7 +331,10 @@ class Receiver:
         self.segment_gap_s = self.frame.tail_s + 0.5 + self.frame.lead_s + self.frame.preamble_s
         # failed detections kept for combining with a later copy (_combine):
         # (chirp start, the audio of its longest window)
-        self._failed: deque[tuple[int, np.ndarray]] = deque(maxlen=4)
+        self._failed: deque[tuple[int, np.ndarray]] = deque(maxlen=8)
+        # ... and decoded ones: a later copy that fails alone (a retry whose
+        # ACK is owed again) is read with the copy that was decoded
+        self._decoded: deque[tuple[int, np.ndarray]] = deque(maxlen=4)
         self.combine_s = float(combine_s)
         self._seg_info: OrderedDict[tuple[int, int], dict[int, _SegInfo]] = OrderedDict()
         self._expected: dict[Any, Expected] = {}
@@ -683,10 +713,11 @@ class Receiver:
         each from its own first token and aligned to the sample by
         cross-correlation, are averaged before the ASR (:func:`_coherent_mean`:
         k copies read like one at +10 log10 k dB). The mean goes through the
-        full FEC schedule: this detection with each of the
-        framing.COMBINE_WINDOWS newest earlier failed detections of the last
-        ``combine_s``, then with both (framing.COMBINED_READS reads in all,
-        counted in framing.false_accept_bound).
+        full FEC schedule (and the expected-frame match): this detection with
+        each of the framing.COMBINE_WINDOWS earlier failed detections of the
+        last ``combine_s`` that correlate best with it, then with both
+        (framing.COMBINED_READS reads in all, counted in
+        framing.false_accept_bound and expect.false_match_bound).
 
         Measured against adding the copies' CTC log-posteriors instead (100
         messages at mixed noise -10 dB, each segment sent three times): 59 %
@@ -694,27 +725,34 @@ class Receiver:
         cur = p.longest
         if not self.recover or cur is None or cur.logp is None:
             return None
-        horizon = p.chirp_start - int(self.combine_s * SR)
-        olds: list[int] = []
-        for k in range(len(self._failed) - 1, -1, -1):
-            t_old, audio = self._failed[k]
-            if t_old < horizon or len(audio) < HOP * 4:
-                continue
-            olds.append(k)
-            if len(olds) == framing.COMBINE_WINDOWS:
-                break
-        groups = [[k] for k in olds] + ([olds] if len(olds) >= 2 else [])
         a = p.token_start + cur.shift
         cur_audio = self._slice(a, a + cur.length)
+        # the earlier failures most like this one (on a shared air the copy of
+        # this frame need not be the newest failure): by correlation
+        horizon = p.chirp_start - int(self.combine_s * SR)
+        cand = [(_align(cur_audio, audio)[1], i, audio)
+                for i, (t_old, audio) in enumerate(self._failed)
+                if t_old >= horizon and len(audio) >= HOP * 4]
+        # a decoded copy only when it is surely this frame (else a stray
+        # detection would read as a copy of it: a duplicate, and a needless ACK)
+        cand += [(sc, -1, audio) for sc, audio in
+                 ((_align(cur_audio, audio)[1], audio) for t_old, audio in self._decoded
+                  if t_old >= horizon and len(audio) >= HOP * 4) if sc >= DECODED_MATCH]
+        best = sorted(cand, key=lambda c: -c[0])[: framing.COMBINE_WINDOWS]
+        olds = list(range(len(best)))
+        groups = [[k] for k in olds] + ([olds] if len(olds) >= 2 else [])
         for group in groups[: framing.COMBINED_READS]:
-            mean = _coherent_mean([self._failed[k][1] for k in group], cur_audio)
+            mean = _coherent_mean([best[k][2] for k in group], cur_audio)
             lp, n_real = self._asr(mean, p.drift, a)
             if lp is None:
                 continue
             att = self._read(p, lp, lp.argmax(axis=1), n_real, cur.length, cur.shift, full=True)
+            if att.segment is None and self._expected and att.logp is not None:
+                att = self._match(p, att)       # an expected ACK (counted in expect.false_match_bound)
             if att.segment is not None:
-                for k in sorted(group, reverse=True):
-                    del self._failed[k]
+                used = {best[k][1] for k in group} - {-1}
+                self._failed = deque((f for i, f in enumerate(self._failed) if i not in used),
+                                     maxlen=self._failed.maxlen)
                 self.stats["combined"] += 1
                 log.debug("detection at %.2f s decoded combined with %d earlier one(s)",
                           p.chirp_start / SR, len(group))
@@ -837,6 +875,9 @@ class Receiver:
         seg = att.segment
         assert seg is not None
         self.stats["segments"] += 1
+        if self.recover:
+            a = p.token_start + att.shift
+            self._decoded.append((p.chirp_start, self._slice(a, a + max(att.length, HOP * 4)).copy()))
         self.stats["corrected"] += seg.corrected
         if self.my_id is not None and seg.sender == self.my_id:
             self.stats["own"] += 1        # our own voice, heard back from the room
