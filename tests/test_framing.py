@@ -182,7 +182,7 @@ def test_same_transmission_twice_is_one_message():
     assert deliver_all(segs, r, t=5.0) == []
     # past dedupe_s, a copy of the sender's latest message is still a retransmission ...
     assert deliver_all(segs, r, t=30.0) == []
-    assert deliver_all(segs, r, t=95.0) == [ids]   # ... until retry_s after the last copy
+    assert deliver_all(segs, r, t=35.0 + framing.RETRY_S) == [ids]   # ... until retry_s after the last copy
 
 
 def test_retransmission_of_latest_vs_wrapped_seq():
