@@ -201,19 +201,20 @@ def _align(cur: np.ndarray, x: np.ndarray, max_lag: int = ALIGN_LAG) -> tuple[in
     return lag, float(lags[k]) / spread if spread > 0 else 0.0
 
 
-def _coherent_mean(olds: list[np.ndarray], cur: np.ndarray, max_lag: int = ALIGN_LAG) -> np.ndarray:
+def _coherent_mean(olds: list[np.ndarray], cur: np.ndarray, max_lag: int = ALIGN_LAG,
+                   lags: list[int] | None = None) -> np.ndarray:
     """Sample-aligned mean of identical transmissions heard in independent
-    noise (each old copy shifted onto ``cur`` by :func:`_align`): the signal
-    adds in phase, the noise does not, so k copies read like one at
-    +10 log10(k) dB."""
+    noise (each old copy shifted onto ``cur`` by its ``lags`` entry, found by
+    :func:`_align` when not given): the signal adds in phase, the noise does
+    not, so k copies read like one at +10 log10(k) dB."""
     n = len(cur)
     acc = cur.astype(np.float64).copy()
     cnt = np.ones(n)
-    for x in olds:
+    for j, x in enumerate(olds):
         m = min(len(x), n)
         if m < HOP * 4:
             continue
-        lag, _ = _align(cur, x, max_lag)
+        lag = lags[j] if lags is not None else _align(cur, x, max_lag)[0]
         lo, hi = max(0, lag), min(n, m + lag)
         acc[lo:hi] += x[lo - lag: hi - lag]
         cnt[lo:hi] += 1
@@ -730,19 +731,20 @@ class Receiver:
         # the earlier failures most like this one (on a shared air the copy of
         # this frame need not be the newest failure): by correlation
         horizon = p.chirp_start - int(self.combine_s * SR)
-        cand = [(_align(cur_audio, audio)[1], i, audio)
-                for i, (t_old, audio) in enumerate(self._failed)
-                if t_old >= horizon and len(audio) >= HOP * 4]
+
+        def scored(pool: deque) -> list[tuple[float, int, int, np.ndarray]]:
+            """(score, lag, index in pool, audio) of the pool's recent windows."""
+            return [(*_align(cur_audio, audio)[::-1], i, audio) for i, (t_old, audio) in enumerate(pool)
+                    if t_old >= horizon and len(audio) >= HOP * 4]
+
+        cand = scored(self._failed)
         # a decoded copy only when it is surely this frame (else a stray
         # detection would read as a copy of it: a duplicate, and a needless ACK)
-        cand += [(sc, -1, audio) for sc, audio in
-                 ((_align(cur_audio, audio)[1], audio) for t_old, audio in self._decoded
-                  if t_old >= horizon and len(audio) >= HOP * 4) if sc >= DECODED_MATCH]
+        cand += [(sc, lag, -1, audio) for sc, lag, _, audio in scored(self._decoded) if sc >= DECODED_MATCH]
         best = sorted(cand, key=lambda c: -c[0])[: framing.COMBINE_WINDOWS]
-        olds = list(range(len(best)))
-        groups = [[k] for k in olds] + ([olds] if len(olds) >= 2 else [])
+        groups = [[c] for c in best] + ([best] if len(best) >= 2 else [])
         for group in groups[: framing.COMBINED_READS]:
-            mean = _coherent_mean([best[k][2] for k in group], cur_audio)
+            mean = _coherent_mean([c[3] for c in group], cur_audio, lags=[c[1] for c in group])
             lp, n_real = self._asr(mean, p.drift, a)
             if lp is None:
                 continue
@@ -750,7 +752,7 @@ class Receiver:
             if att.segment is None and self._expected and att.logp is not None:
                 att = self._match(p, att)       # an expected ACK (counted in expect.false_match_bound)
             if att.segment is not None:
-                used = {best[k][1] for k in group} - {-1}
+                used = {c[2] for c in group} - {-1}
                 self._failed = deque((f for i, f in enumerate(self._failed) if i not in used),
                                      maxlen=self._failed.maxlen)
                 self.stats["combined"] += 1
