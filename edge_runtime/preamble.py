@@ -72,6 +72,27 @@ def assemble(token_audio: np.ndarray, frame: FrameConfig = FRAME, cfg: AudioConf
 # ~0.22 and PS token audio ~0.19, while a chirp scores ~0.95 at 0 dB mixed
 # noise, ~0.75 under RT60 0.4 s reverb at 0 dB direct-to-reverberant ratio,
 # and stays above 0.3 down to about -15 dB SNR.
+#
+# Rooms. s_k divides one path's share by the energy of every path in the
+# window, so where early reflections carry most of the energy (a far speaker,
+# a small live room) a clean chirp scores only sqrt(direct share): 0.25-0.40
+# in simulated shoebox rooms at 3-5 m. A second, room statistic keeps the
+# energy of the reflections: for each of the chirp's REVERB_PARTS thirds h
+# (zero drift; 33 ms each, so +-2 % drift moves a third by < 1 ms),
+#   r_h[l] = sqrt( sum_{j in l + [-W/4, 3W/4)} |c_h[j]|^2 / (G_h |b_h|^2 E_h[l]) )
+# with W = REVERB_WINDOW_S of lags, E_h the energy over that third's span
+# widened by the window, and G_h the template's own autocorrelation energy
+# (so a clean chirp scores 1). That is the share of the received energy that
+# the chirp's delayed copies (any room response up to W long) explain. A third
+# alone is not enough: a short click or an onset in an otherwise empty window
+# is explained by W shifts of any template; requiring every third
+# (r = min_h r_h) rules that out, since a click lies in one third's window
+# only. A lag then qualifies if s >= threshold, or if s >= REVERB_FLOOR and r
+# (max over +-W/2, since s peaks at the strongest arrival, not the first) >=
+# REVERB_THRESHOLD. Both were set on simulated rooms and synthetic streams,
+# never on the measured rooms: shoebox 3 m / 5 m at real noise 5 dB score r
+# 0.42-0.56, token audio and the real noise recordings at most 0.36, and
+# none of the latter reaches both s >= 0.23 and r >= 0.40.
 # --------------------------------------------------------------------------
 from dataclasses import dataclass  # noqa: E402
 
@@ -85,6 +106,12 @@ MIN_SPACING_S = 0.5
 DEFAULT_BLOCK = 16_384
 _EDGE = 16                  # decimated samples of slack at block edges
 _CELL = 32                  # peak-picking cell (decimated lags)
+REVERB_PARTS = 3
+REVERB_WINDOW_S = 0.01
+REVERB_THRESHOLD = 0.40
+REVERB_FLOOR = 0.23
+FIRST_ARRIVAL_S = 0.03
+FIRST_ARRIVAL_FRAC = 0.7
 
 
 @dataclass(frozen=True)
@@ -97,12 +124,15 @@ class Detection:
     drift: estimated clock drift (the receiver's clock runs 1 + drift times
         the transmitter's; chirp(drift=...) convention).
     score: normalised matched-filter score in [0, 1].
+    room: found by the room rule only (score under the threshold): a weaker
+        claim, which a receiver should not let cut short an earlier window.
     """
 
     token_start: int
     chirp_start: int
     drift: float
     score: float
+    room: bool = False
 
 
 @lru_cache(maxsize=4)
@@ -130,6 +160,10 @@ class _Bank:
     win: int             # energy window (decimated samples)
     left: int            # first valid decimated lag in a block
     drifts: np.ndarray   # (K,)
+    pf: np.ndarray       # (P, Nd) conj spectra of the chirp's parts (room statistic)
+    pden: np.ndarray     # (P,) G_h |b_h|^2
+    pspan: np.ndarray    # (P, 2) decimated energy span of part h, relative to the lag
+    rw: int              # room window (decimated lags); sums over l + [-rw//4, rw - rw//4)
 
 
 @lru_cache(maxsize=8)
@@ -153,7 +187,42 @@ def _bank(frame: FrameConfig, cfg: AudioConfig, block: int) -> _Bank:
         bfs.append(np.conj(np.fft.fft(b)))
         norms.append(np.sqrt(np.sum(np.abs(b) ** 2)))
     left = -(-(m - 1) // DECIM) + _EDGE
-    return _Bank(block, bins, wf, np.stack(bfs).astype(np.complex64), np.array(norms), win, left, drifts)
+    pf, pden, pspan, rw = _parts(frame, cfg, block, bins, wf, win)
+    return _Bank(block, bins, wf, np.stack(bfs).astype(np.complex64), np.array(norms), win, left, drifts,
+                 pf, pden, pspan, rw)
+
+
+def _parts(frame: FrameConfig, cfg: AudioConfig, block: int, bins: slice, wf: np.ndarray,
+           win: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Templates and normalisers of the room statistic (see the comment above)."""
+    c = np.asarray(chirp.__wrapped__(frame, cfg, 0.0), np.float64)
+    n, m = len(c), FIR_TAPS
+    q = n // REVERB_PARTS
+    rw = int(round(REVERB_WINDOW_S * cfg.sample_rate / DECIM))
+    fade = min(q // 4, int(0.0015 * cfg.sample_rate))
+    ramp = 0.5 - 0.5 * np.cos(np.pi * np.arange(fade) / fade)
+    taper = np.ones(q)
+    taper[:fade], taper[-fade:] = ramp, ramp[::-1]
+    full = np.fft.ifft(np.fft.rfft(c, block)[bins] * wf)          # the chirp as the scanner sees it
+    pe = np.concatenate(([0.0], np.cumsum(np.abs(full) ** 2)))
+    pfs, dens, spans = [], [], []
+    for h in range(REVERB_PARTS):
+        t = np.zeros(n)
+        t[h * q:(h + 1) * q] = c[h * q:(h + 1) * q] * taper
+        b = np.fft.ifft(np.fft.rfft(t, block)[bins] * wf)
+        b[win:] = 0.0
+        bconj = np.conj(np.fft.fft(b))
+        nb2 = float(np.sum(np.abs(b) ** 2))
+        lo = (h * q) // DECIM - rw // 4
+        hi = -(-((h + 1) * q + m - 1) // DECIM) + rw - rw // 4
+        # G_h: the autocorrelation energy against the whole chirp at lag 0, so
+        # that the clean chirp's statistic is exactly 1 there
+        auto = np.abs(np.fft.ifft(np.fft.fft(full) * bconj)) ** 2
+        g = float(auto.sum()) / (nb2 * float(pe[min(hi, len(full))] - pe[max(lo, 0)]))
+        pfs.append(bconj)
+        dens.append(g * nb2)
+        spans.append((lo, hi))
+    return (np.stack(pfs).astype(np.complex64), np.array(dens), np.array(spans, int), rw)
 
 
 class PreambleScanner:
@@ -170,8 +239,11 @@ class PreambleScanner:
 
     def __init__(self, threshold: float = DEFAULT_THRESHOLD, frame: FrameConfig = FRAME,
                  cfg: AudioConfig = AUDIO, block: int = DEFAULT_BLOCK,
-                 min_spacing_s: float = MIN_SPACING_S) -> None:
+                 min_spacing_s: float = MIN_SPACING_S, room: bool = True,
+                 room_threshold: float = REVERB_THRESHOLD, room_floor: float = REVERB_FLOOR) -> None:
         self.threshold = float(threshold)
+        self.room = bool(room) and room_floor < threshold
+        self.room_threshold, self.room_floor = float(room_threshold), float(room_floor)
         self.frame, self.cfg = frame, cfg
         block = int(block)
         if block % DECIM or block < 8192:
@@ -193,8 +265,10 @@ class PreambleScanner:
         self._c0 = 0
         self._n_cells = 0                # cells scored so far
         self._decided = 0                # cells < this are decided
-        self._info: dict[int, tuple[int, float, np.ndarray]] = {}  # cell -> (pos, score, per-template)
+        self._info: dict[int, tuple[int, float, np.ndarray, bool]] = {}  # cell -> (pos, score, per-template)
         self._done = False
+        self._lookback = int(round(FIRST_ARRIVAL_S * cfg.sample_rate / DECIM)) + 1
+        self._tail = np.zeros(0)
 
     # -- core ---------------------------------------------------------------
     def _score_block(self, blk: np.ndarray, n_lags: int) -> None:
@@ -212,14 +286,24 @@ class PreambleScanner:
         den = np.sqrt(np.maximum(en, 0.0) + floor)
         s = c[:, l0 : l0 + n_lags] / (bk.norms[:, None] * den[None, :])
         best = s.max(axis=0)
+        if self.room:
+            # a lag counts if it reaches the threshold, or if a room explains it
+            weak = np.flatnonzero((best >= self.room_floor) & (best < self.threshold))
+            if weak.size:
+                r = self._room(xf.astype(np.complex64), e, floor, n_lags, weak)
+                weak = weak[r >= self.room_threshold]
+            stat = np.where(best >= self.threshold, best, -1.0)
+            stat[weak] = best[weak]
+        else:
+            stat = best
         n_cells = -(-n_lags // _CELL)
         padded = np.full(n_cells * _CELL, -1.0)
-        padded[:n_lags] = best
+        padded[:n_lags] = stat
         cells = padded.reshape(n_cells, _CELL)
         arg = cells.argmax(axis=1)
         cm = cells[np.arange(n_cells), arg]
         first = self._n_cells
-        hits = np.flatnonzero(cm >= self.threshold)
+        hits = np.flatnonzero(cm >= min(self.threshold, self.room_floor if self.room else 1.0))
         if hits.size:
             # necessary condition inside this block: beat cells within +-k
             k = self._k
@@ -229,17 +313,57 @@ class PreambleScanner:
                 if cm[j] <= left.max() or cm[j] < right.max():
                     continue
                 i = int(j * _CELL + arg[j])
+                room = bool(best[i] < self.threshold)
+                o = len(self._tail)
+                arr = np.concatenate((self._tail, best))      # lags from -o on
+                if room:
+                    i = self._first_arrival(arr, i + o) - o
                 frac = 0.0
-                if 0 < i < n_lags - 1:
-                    a, b_, c_ = best[i - 1], best[i], best[i + 1]
+                if -o < i < n_lags - 1:
+                    a, b_, c_ = arr[i + o - 1], arr[i + o], arr[i + o + 1]
                     d2 = a - 2 * b_ + c_
                     if d2 < 0:
                         frac = float(np.clip(0.5 * (a - c_) / d2, -0.5, 0.5))
-                ks = s[:, max(0, i - 8) : i + 9].max(axis=1)
+                ks = s[:, max(0, i - 8) : max(9, i + 9)].max(axis=1)
                 pos = int(round((first * _CELL + i + frac) * DECIM))
-                self._info[first + int(j)] = (pos, float(min(best[i], 1.0)), ks)
+                sc = float(min(arr[i + o], 1.0))
+                self._info[first + int(j)] = (pos, sc, ks, room)
         self._cmax = np.concatenate((self._cmax, cm))
         self._n_cells += n_cells
+        # the lags just before the next block, for its first-arrival search
+        self._tail = np.concatenate((self._tail, best))[-self._lookback:]
+
+    def _first_arrival(self, best: np.ndarray, i: int) -> int:
+        """A room detection's strongest arrival is often a reflection up to
+        ~20 ms after the direct path, which is where the tokens start: take the
+        earliest local maximum within FIRST_ARRIVAL_S before it that reaches
+        FIRST_ARRIVAL_FRAC of its score."""
+        lo = max(1, i - int(round(FIRST_ARRIVAL_S * self.cfg.sample_rate / DECIM)))
+        seg = best[lo - 1 : i + 1]
+        peak = (seg[1:-1] >= seg[:-2]) & (seg[1:-1] >= seg[2:]) & (seg[1:-1] >= FIRST_ARRIVAL_FRAC * best[i])
+        hit = np.flatnonzero(peak)
+        return int(lo + hit[0]) if hit.size else i
+
+    def _room(self, xf: np.ndarray, e: np.ndarray, floor: float, n_lags: int,
+              at: np.ndarray) -> np.ndarray:
+        """The room statistic r (module comment), max-pooled over +-W/2, at lags ``at``."""
+        bk = self._bk
+        l0, rw = bk.left, bk.rw
+        a = np.abs(np.fft.ifft(xf[None, :] * bk.pf, axis=1)) ** 2
+        ca = np.concatenate((np.zeros((len(a), 1)), np.cumsum(a, axis=1)), axis=1)
+        lags = np.arange(l0, l0 + n_lags)
+        w0 = lags - rw // 4
+        r = np.full(n_lags, np.inf)
+        for h in range(len(a)):
+            num = ca[h, w0 + rw] - ca[h, w0]
+            lo, hi = bk.pspan[h]
+            # the last third's span may reach ~3 ms past the block at its last
+            # lags; it is cut there (those few lags read a little high)
+            en = e[np.minimum(lags + hi, len(e) - 1)] - e[lags + lo]
+            r = np.minimum(r, num / (bk.pden[h] * (np.maximum(en, 0.0) + floor)))
+        k = rw // 2
+        near = np.clip(at[:, None] + np.arange(-k, k + 1)[None, :], 0, n_lags - 1)
+        return np.sqrt(np.maximum(r[near].max(axis=1), 0.0))
 
     def _finalize(self, final_all: bool = False) -> list[Detection]:
         """Decide every cell whose +-k neighbourhood is scored."""
@@ -247,12 +371,12 @@ class PreambleScanner:
         upto = self._n_cells if final_all else self._n_cells - k
         out: list[Detection] = []
         for j in sorted(c for c in self._info if c < upto):
-            pos, sc, ks = self._info.pop(j)
+            pos, sc, ks, room = self._info.pop(j)
             lo, hi = max(j - k, self._c0), min(j + k + 1, self._n_cells)
             win = self._cmax[lo - self._c0 : hi - self._c0]
             rel = j - lo
             if win[rel] >= win.max() and int(np.argmax(win >= win[rel])) == rel:
-                out.append(self._detection(pos, sc, ks))
+                out.append(self._detection(pos, sc, ks, room))
         self._decided = max(self._decided, upto)
         # keep k cells before the first undecided cell
         drop = max(0, self._decided - k) - self._c0
@@ -261,7 +385,7 @@ class PreambleScanner:
             self._c0 += drop
         return out
 
-    def _detection(self, p: int, sc: float, ks: np.ndarray) -> Detection:
+    def _detection(self, p: int, sc: float, ks: np.ndarray, room: bool) -> Detection:
         d = self._bk.drifts
         k = int(np.argmax(ks))
         drift = float(d[k])
@@ -271,7 +395,7 @@ class PreambleScanner:
             if den < 0:
                 drift += float(np.clip(0.5 * (a - c) / den, -0.5, 0.5)) * float(d[1] - d[0])
         tok = p + int(round(self._after * (1.0 + drift)))
-        return Detection(token_start=tok, chirp_start=p, drift=drift, score=sc)
+        return Detection(token_start=tok, chirp_start=p, drift=drift, score=sc, room=room)
 
     # -- public -------------------------------------------------------------
     def push(self, chunk: np.ndarray) -> list[Detection]:

@@ -483,8 +483,11 @@ class Receiver:
                 self.stats["late"] += 1
                 log.warning("detection at %.2f s arrived after its audio left the buffer",
                             chirp_start / SR)
-            for p in self._pending:               # the earlier window stops before this chirp
-                if p.token_start < chirp_start:
+            # The earlier window stops before this chirp, unless only the room
+            # rule found it: token audio sometimes passes that rule, and cutting
+            # a message short for it would lose the message.
+            for p in self._pending:
+                if p.token_start < chirp_start and not d.room:
                     p.limit = min(p.limit, chirp_start)
             p = _Pending(chirp_start=chirp_start, token_start=token_start,
                          drift=float(d.drift), score=float(d.score),

@@ -132,6 +132,55 @@ def test_reverb_with_drift_and_noise():
     check(dets, truth * 0.985)
 
 
+def early_reflections(drr_db: float, rng, span_s: float = 0.03, rt60: float = 0.3) -> np.ndarray:
+    """Direct path at 0 + a dense 30 ms cluster of early reflections (a far
+    speaker in a small live room) + a weak diffuse tail."""
+    n = int(rt60 * SR)
+    t = np.arange(n) / SR
+    h = rng.standard_normal(n) * np.where(t < span_s, 1.0, 0.3 * np.exp(-6.91 * (t - span_s) / rt60))
+    h[: int(0.001 * SR)] = 0.0
+    h *= np.sqrt(10 ** (-drr_db / 10) / np.sum(h**2))
+    h[0] = 1.0
+    return h
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_room_rule_finds_chirps_the_coherent_score_misses(seed):
+    # At -12 dB direct-to-early ratio the chirp's coherent score is ~0.28,
+    # under the 0.3 threshold; the room statistic finds every chirp, and the
+    # first-arrival step puts the tokens within 5 ms (a tenth of a chip; the
+    # cluster's arrivals are nearly equal) although the strongest arrival is a
+    # reflection up to 30 ms late.
+    rng = np.random.default_rng(seed)
+    x, truth = make_stream(seed=5)
+    y = add_noise(reverberate(x, early_reflections(-12.0, rng)), 10.0, rng)
+    plain = PreambleScanner(room=False)
+    assert plain.push(y) + plain.flush() == []
+    dets = find_preambles(y)
+    check(dets, truth, tol=int(0.005 * SR))
+    assert all(d.room and d.score < DEFAULT_THRESHOLD for d in dets)
+
+
+def test_room_rule_ignores_clicks_onsets_and_tones():
+    # What a template's delayed copies explain trivially: an isolated click,
+    # a click train, a burst that starts from silence, and steady tones.
+    rng = np.random.default_rng(3)
+    n = 6 * SR
+    x = 1e-3 * rng.standard_normal(n)
+    for t in rng.integers(SR // 2, n - SR // 2, size=40):
+        x[t] += rng.choice([-1, 1]) * rng.uniform(0.2, 1.0)
+    x[2 * SR: 3 * SR] += 0.3 * rng.standard_normal(SR)
+    tt = np.arange(n) / SR
+    x[4 * SR:] += 0.2 * np.sin(2 * np.pi * 1000 * tt[4 * SR:]) + 0.1 * np.sin(2 * np.pi * 2300 * tt[4 * SR:])
+    click = np.zeros(3 * SR)
+    click[SR] = 1.0                                   # a click in digital silence
+    for y in (x, click):
+        assert find_preambles(y) == []
+        # the room statistic alone, at every lag whatever its coherent score
+        sc = PreambleScanner(room_floor=0.0)
+        assert sc.push(y) + sc.flush() == []
+
+
 def test_edges_and_silence():
     c = np.asarray(chirp(), np.float64)
     assert find_preambles(np.zeros(SR * 3)) == []
@@ -206,7 +255,7 @@ def test_streaming_latency():
 @pytest.mark.skipif(not NOISE_FILES, reason="no real noise recordings")
 def test_false_alarms_real_noise(capsys):
     sf = pytest.importorskip("soundfile")
-    total, seconds, worst = 0, 0.0, 0.0
+    total, seconds, worst, room = 0, 0.0, 0.0, 0
     for path in NOISE_FILES:
         x, sr = sf.read(path, dtype="float32")
         assert sr == SR
@@ -219,10 +268,14 @@ def test_false_alarms_real_noise(capsys):
         total += sum(d.score >= DEFAULT_THRESHOLD for d in dets)
         worst = max([worst] + [d.score for d in dets])
         seconds += len(x) / sr
+        # the default scanner, room rule included
+        room += len(find_preambles(x))
     with capsys.disabled():
         print(f"\n[preamble] false alarms on {len(NOISE_FILES)} real noise files ({seconds:.0f} s): "
-              f"{total} at threshold {DEFAULT_THRESHOLD}; highest noise score {worst:.3f}")
+              f"{total} at threshold {DEFAULT_THRESHOLD}; highest noise score {worst:.3f}; "
+              f"{room} with the room rule")
     assert total <= 2
+    assert room == 0
 
 
 def test_scan_speed():
