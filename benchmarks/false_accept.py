@@ -1,7 +1,7 @@
 """Wrong-valid rate of the real Receiver on garbage: transmissions whose checks
 are broken, and noise that sets off the chirp detector.
 
-    python benchmarks/false_accept.py [--n 20000] [--noise-min 10] [--json out.json]
+    python benchmarks/false_accept.py [--n 20000] [--noise-min 10] [--jobs 2] [--json out.json]
 
 Every garbage transmission is a real chirp + TTS + Griffin-Lim segment (the
 shipped models, the deployment path) whose token string is not a codeword
@@ -142,6 +142,54 @@ def run_garbage(bundle, n: int, seed: int, per_stream: int = 40, log=None,
     return res
 
 
+SHARD = 500   # garbage transmissions per shard (a shard's streams and seed are fixed by its index)
+
+
+def _shard(args: tuple) -> dict:
+    models, n, seed, index, expected = args
+    return run_garbage(S.load_bundle(models), n, seed * 1_000 + index, expected=expected)
+
+
+def merge(parts: list[dict]) -> dict:
+    """Sum shard results (counts add; wrong texts concatenate)."""
+    out: dict = dict(n=0, valid=0, recovered=0, detections=0, invalid=0, decodes=0, matched=0,
+                     by_kind={}, wrong=[], wall_s=0.0, shards=len(parts))
+    for r in parts:
+        for k in ("n", "valid", "recovered", "detections", "invalid", "decodes", "matched", "wall_s"):
+            out[k] += r[k]
+        for k, v in r["by_kind"].items():
+            out["by_kind"][k] = out["by_kind"].get(k, 0) + v
+        out["wrong"] += r["wrong"]
+    return out
+
+
+def run_sharded(models: str | None, n: int, seed: int, jobs: int, expected: bool,
+                partial: Path | None = None, log=None) -> dict:
+    """``n`` garbage transmissions in shards of SHARD on ``jobs`` processes.
+    After every shard the merged result so far is written to ``partial`` (if
+    given), so a run cut short still reports what it measured."""
+    import multiprocessing as mp
+
+    sizes = [min(SHARD, n - i) for i in range(0, n, SHARD)]
+    tasks = [(models, m, seed, i, expected) for i, m in enumerate(sizes)]
+    done: list[dict] = []
+    t0 = time.perf_counter()
+    with mp.get_context("spawn").Pool(jobs) as pool:
+        for r in pool.imap_unordered(_shard, tasks):
+            done.append(r)
+            g = merge(done)
+            if partial:
+                partial.write_text(json.dumps(dict(garbage=g, complete=len(done) == len(tasks)), indent=1))
+            if log:
+                el = time.perf_counter() - t0
+                log(f"\r[false_accept] {g['n']}/{n} garbage transmissions in {len(done)}/{len(tasks)} shards, "
+                    f"{g['valid']} valid, {g['detections']} detections, {el:.0f} s "
+                    f"(~{el / g['n'] * (n - g['n']) / 60:.0f} min left)")
+    g = merge(done)
+    g["wall_s"] = time.perf_counter() - t0
+    return g
+
+
 def run_words(n: int, seed: int) -> dict:
     """Token level, no audio: ``n`` uniformly random speakable words of every
     codeword length, each decoded at every level with the worst erasure count
@@ -193,15 +241,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--expected", action="store_true",
                     help="every receiver also waits for one ACK (matched detection, edge_runtime.expect), "
                          "and a quarter of the garbage is that peer's ACKs of other seqs, 1-3 symbols wrong")
-    ap.add_argument("--json", metavar="FILE")
+    ap.add_argument("--jobs", type=int, default=1,
+                    help=f"processes for the garbage transmissions (default 1); with more than one, the "
+                         f"garbage runs in shards of {SHARD} (other streams than --jobs 1, same statistics)")
+    ap.add_argument("--json", metavar="FILE",
+                    help="write the results as JSON; with --jobs > 1 it is also rewritten after every shard")
     a = ap.parse_args(argv)
+    if a.jobs < 1:
+        ap.error("--jobs must be at least 1")
     bundle = S.load_bundle(a.models)
     log = lambda s: print(s, end="", file=sys.stderr, flush=True)  # noqa: E731
     words = run_words(a.words, a.seed) if a.words > 0 else None
     if words:
         print(f"random words (no audio): {words['candidates']} candidate decodes at the worst erasure "
               f"count, {words['accepted']} accepted (bound {words['bound']:.1e} expected)", flush=True)
-    g = run_garbage(bundle, a.n, a.seed, log=log, expected=a.expected) if a.n > 0 else None
+    if a.n <= 0:
+        g = None
+    elif a.jobs > 1:
+        g = run_sharded(a.models, a.n, a.seed, a.jobs, a.expected, Path(a.json) if a.json else None, log=log)
+    else:
+        g = run_garbage(bundle, a.n, a.seed, log=log, expected=a.expected)
     print(file=sys.stderr)
     noise = run_noise(bundle, a.noise_min, a.seed) if a.noise_min > 0 else None
     bound = framing.false_accept_bound()
