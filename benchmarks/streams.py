@@ -249,6 +249,7 @@ class Condition:
     noise_file: str | None = None # one real recording instead of the loop over all 12
     sim_room_m: float | None = None  # simulated shoebox (channel.shoebox_rir), speaker-mic distance
     sim_rt60: tuple[float, float] = (0.3, 0.8)   # its RT60 range, drawn per message
+    tilt_db_oct: float | None = None  # microphone/mount tilt: +-this dB/octave (sign drawn per message)
 
     def describe(self) -> str:
         bits = []
@@ -256,6 +257,8 @@ class Condition:
             bits.append("measured rooms")
         if self.sim_room_m:
             bits.append(f"sim. room {self.sim_room_m:g} m")
+        if self.tilt_db_oct:
+            bits.append(f"tilt ±{self.tilt_db_oct:g} dB/oct")
         if self.rt60:
             bits.append(f"diffuse RT60 {self.rt60:g} s")
         if self.noise_file:
@@ -284,6 +287,10 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     # speaker's band) with real noise: issue "Codec v2"'s room rows.
     Condition("simroom_1m_real_10dB", snr_db=10.0, noise="real", sim_room_m=1.0),
     Condition("simroom_3m_real_5dB", snr_db=5.0, noise="real", sim_room_m=3.0),
+    # A microphone or mount that tilts the spectrum (an ear-like housing lifts
+    # the highs, a muffled one the lows): +-6 dB/octave about 1.1 kHz, in a
+    # simulated 1 m room.
+    Condition("tilt6_simroom_1m_real_10dB", snr_db=10.0, noise="real", sim_room_m=1.0, tilt_db_oct=6.0),
 ]}
 
 
@@ -389,6 +396,10 @@ def build_stream(synth: Synth, texts: Sequence[str], cond: Condition, seed: int 
             h = ch.shoebox_rir(float(rng.uniform(*cond.sim_rt60)), cond.sim_room_m, rng)
             wav = _fftconv(ch.small_speaker(wav), h)
             wav = wav * np.float32(np.sqrt(dry / max(ch.active_power(wav), 1e-20)))
+        if cond.tilt_db_oct:
+            dry = ch.active_power(wav)
+            wav = spectral_tilt(wav, cond.tilt_db_oct * float(rng.choice([-1.0, 1.0])))
+            wav = wav * np.float32(np.sqrt(dry / max(ch.active_power(wav), 1e-20)))
         if cond.rt60:
             dry = ch.active_power(wav)
             wav = _fftconv(wav, ch.exp_rir(cond.rt60, delay_s=0.02, rng=rng))
@@ -416,6 +427,15 @@ def build_stream(synth: Synth, texts: Sequence[str], cond: Condition, seed: int 
             noise = ch.colored_noise(len(x), "mixed", rng)
         x = (x + noise * np.float32(np.sqrt(ps / 10 ** (cond.snr_db / 10)))).astype(np.float32)
     return Stream(x, sent, cond, seed, sources)
+
+
+def spectral_tilt(x: np.ndarray, db_per_oct: float, pivot_hz: float = 1100.0) -> np.ndarray:
+    """``x`` through a filter of ``db_per_oct`` (power) about ``pivot_hz``,
+    flat below 100 Hz (zero phase, by FFT)."""
+    n = len(x)
+    f = np.fft.rfftfreq(n, 1.0 / SR)
+    g = 10.0 ** (db_per_oct * np.log2(np.maximum(f, 100.0) / pivot_hz) / 20.0)
+    return np.fft.irfft(np.fft.rfft(x) * g, n).astype(np.float32)
 
 
 def _fftconv(x: np.ndarray, h: np.ndarray) -> np.ndarray:

@@ -48,7 +48,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from . import align, framing, vocab
+from . import align, equalize, framing, vocab
 from .auth import Key, ReplayGuard
 from .config import AUDIO, FRAME, FrameConfig
 from .expect import Expected, match as match_expected
@@ -134,6 +134,7 @@ class _Pending:
     limit: int                 # absolute end of the longest window
     noise_power: float | None
     next_len: int              # next ladder length (samples after token_start)
+    noise_mel: np.ndarray | None = None   # mean mel power before the chirp (equalize)
     tried: set = field(default_factory=set)
     best: _Attempt | None = None
     longest: _Attempt | None = None
@@ -271,7 +272,7 @@ class Receiver:
     def __init__(self, models_dir: str | None = None, bundle: Any = None, threads: int = 1,
                  sample_rate: int = AUDIO.sample_rate, *, threshold: float = DEFAULT_THRESHOLD,
                  early_step_s: float = 0.5, dedupe_s: float = 10.0, retry_s: float = framing.RETRY_S,
-                 min_invalid_tokens: int = 4, recover: bool = True,
+                 min_invalid_tokens: int = 4, recover: bool = True, equalize: bool = True,
                  my_id: int | None = None, accept_from: Iterable[int] | None = None,
                  key: Key | None = None, replay_state: str | None = None,
                  levels: Sequence[int] = framing.LEVELS, combine_s: float = 30.0) -> None:
@@ -298,6 +299,7 @@ class Receiver:
         self.tail_pad = int(round(0.08 * SR))                 # kept after the last loud hop
         self.max_sos = int(round(0.3 * SR))                   # SOS must be emitted this early
         self.recover = bool(recover)
+        self.equalize = bool(equalize)
         # Link layer: which messages are ours, who we listen to, the shared key.
         self.my_id = None if my_id is None else int(my_id)
         self.accept_from = None if accept_from is None else frozenset(int(a) for a in accept_from)
@@ -317,7 +319,7 @@ class Receiver:
         self.reassembler = framing.Reassembler(dedupe_s=dedupe_s, retry_s=retry_s)
         self.stats = dict(detections=0, decodes=0, segments=0, valid=0, invalid=0,
                           recovered=0, corrected=0, not_for_us=0, refused=0, duplicates=0,
-                          acks=0, own=0, combined=0, matched=0, overflows=0, skipped_samples=0,
+                          acks=0, own=0, combined=0, equalized=0, matched=0, overflows=0, skipped_samples=0,
                           late=0)
         self._buf = np.zeros(0, np.float32)
         self._buf_start = 0            # absolute index of self._buf[0]
@@ -473,6 +475,12 @@ class Receiver:
             return None
         return float(np.median(np.mean(x[: k * HOP].reshape(k, HOP) ** 2, axis=1)))
 
+    def _noise_mel(self, chirp_start: int) -> np.ndarray | None:
+        if not self.equalize:
+            return None
+        a = max(chirp_start - self.noise_len, self._buf_start, 0)
+        return equalize.noise_mel(self._slice(a, chirp_start - self.noise_guard))
+
     def _new_detections(self, dets: list) -> list[Message]:
         for d in dets:
             chirp_start = int(d.chirp_start) + self._scan_offset
@@ -492,7 +500,8 @@ class Receiver:
             p = _Pending(chirp_start=chirp_start, token_start=token_start,
                          drift=float(d.drift), score=float(d.score),
                          limit=token_start + self.window,
-                         noise_power=self._noise_power(chirp_start), next_len=self.min_len)
+                         noise_power=self._noise_power(chirp_start), next_len=self.min_len,
+                         noise_mel=self._noise_mel(chirp_start))
             log.debug("preamble at %.3f s (score %.2f, drift %+.4f)", chirp_start / SR,
                       p.score, p.drift)
             self._pending.append(p)
@@ -617,15 +626,17 @@ class Receiver:
     def _decode(self, p: _Pending, n: int, shift: int = 0) -> _Attempt:
         self.stats["decodes"] += 1
         start = p.token_start + shift
-        lp, n_real = self._asr(self._slice(start, start + n), p.drift, start)
+        lp, n_real = self._asr(self._slice(start, start + n), p.drift, start, p.noise_mel)
         if lp is None:
             return _Attempt([], [], None, start, n, shift=shift)
         return self._read(p, lp, lp.argmax(axis=1), n_real, n, shift)
 
-    def _asr(self, x: np.ndarray, drift: float, start: int) -> tuple[np.ndarray | None, int]:
+    def _asr(self, x: np.ndarray, drift: float, start: int,
+             noise_mel: np.ndarray | None = None) -> tuple[np.ndarray | None, int]:
         """CTC log-posteriors of the window ``x`` (receiver samples from
         ``start``, resampled by the detection's ``drift``), and the receiver
-        samples they span; (None, 0) for a window too short or a model failure."""
+        samples they span; (None, 0) for a window too short or a model failure.
+        ``noise_mel``: the noise before the chirp, for the tilt equaliser."""
         n_real = len(x)
         ratio = 1.0
         if abs(drift) > 1e-3 and n_real > 1:
@@ -639,7 +650,15 @@ class Receiver:
         if len(x) < HOP * 4:
             return None, 0
         try:
-            lp = np.asarray(self.bundle.asr_logits(logmel(normalize_rms(x))), np.float32)
+            if self.equalize:
+                xn = normalize_rms(x)
+                gain2 = float(np.mean(xn.astype(np.float64) ** 2) / max(np.mean(x.astype(np.float64) ** 2), 1e-20))
+                feats, fix = equalize.equalized_logmel(xn, None if noise_mel is None else noise_mel * gain2)
+                if fix:
+                    self.stats["equalized"] += 1
+            else:
+                feats = logmel(normalize_rms(x))
+            lp = np.asarray(self.bundle.asr_logits(feats), np.float32)
         except Exception as e:  # a model failure must not stop the stream
             log.warning("ASR failed on the window at %.2f s: %s", start / SR, e)
             return None, 0
@@ -748,7 +767,7 @@ class Receiver:
         groups = [[c] for c in best] + ([best] if len(best) >= 2 else [])
         for group in groups[: framing.COMBINED_READS]:
             mean = _coherent_mean([c[3] for c in group], cur_audio, lags=[c[1] for c in group])
-            lp, n_real = self._asr(mean, p.drift, a)
+            lp, n_real = self._asr(mean, p.drift, a, p.noise_mel)
             if lp is None:
                 continue
             att = self._read(p, lp, lp.argmax(axis=1), n_real, cur.length, cur.shift, full=True)

@@ -1,0 +1,95 @@
+"""The receiver's spectral-tilt equaliser (edge_runtime.equalize): its
+reference slope matches the shipped TTS, it measures a tilt through noise,
+it leaves ordinary windows exactly alone, and a strongly tilted message is
+read with it and not without."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edge_runtime import equalize, mel
+from edge_runtime.preamble import message_offset
+from edge_runtime.seqstate import SeqStore
+from helpers import feed_all, silence
+
+REPO = Path(__file__).resolve().parents[1]
+needs_models = pytest.mark.skipif(not (REPO / "models" / "artoo.json").exists(), reason="models/ not exported")
+TEXTS = ["<GOTO> bay 3", "<STOP> go", "hello robot 42", "x7q9 zz", "turn left 90", "<REPORT> battery"]
+
+
+def tilt(x: np.ndarray, db_per_oct: float) -> np.ndarray:
+    from benchmarks.streams import spectral_tilt
+
+    return spectral_tilt(np.asarray(x, np.float32), db_per_oct)
+
+
+def slope_of(x: np.ndarray, noise: np.ndarray | None = None) -> float | None:
+    spec = mel.stft(x)
+    return equalize.slope((np.abs(spec) ** 2) @ mel.mel_filterbank().T, equalize.noise_mel(noise))
+
+
+@pytest.fixture(scope="module")
+def tts_windows():
+    from edge_runtime import Transmitter
+    from edge_runtime.inference import ModelBundle
+
+    bundle = ModelBundle.load(str(REPO / "models"))
+    tx = Transmitter(bundle=bundle, sender=5, seq_store=SeqStore(persist=False, start=0))
+    off = message_offset()
+    return bundle, tx, [tx.synthesize(t)[off:] for t in TEXTS]
+
+
+@needs_models
+def test_reference_slope_is_the_shipped_tts(tts_windows):
+    _, _, wins = tts_windows
+    s = np.array([slope_of(w) for w in wins])
+    assert abs(s.mean() - equalize.REFERENCE_DB_PER_OCT) < 0.5, s
+    assert all(equalize.correction(v) == 0.0 for v in s), s
+
+
+@needs_models
+@pytest.mark.parametrize("db", [-6.0, 6.0])
+def test_slope_measures_a_tilt_through_noise(tts_windows, db):
+    _, _, wins = tts_windows
+    rng = np.random.default_rng(0)
+    for w in wins[:3]:
+        base = slope_of(w)
+        y = tilt(w, db)
+        noise = 0.3 * np.sqrt(np.mean(y**2)) * rng.standard_normal(len(y) + 3200).astype(np.float32)
+        got = slope_of(y + noise[3200:], noise[:3200])   # noise heard before the chirp
+        assert got - base == pytest.approx(db, abs=1.0)
+        assert np.sign(equalize.correction(got)) == -np.sign(db)
+
+
+@needs_models
+def test_ordinary_windows_are_left_exactly_alone(tts_windows):
+    _, _, wins = tts_windows
+    for w in wins:
+        feats, fix = equalize.equalized_logmel(w)
+        assert fix == 0.0
+        assert np.array_equal(feats, mel.logmel(w))
+
+
+@needs_models
+@pytest.mark.parametrize("db", [-12.0, 12.0])
+def test_a_strongly_tilted_message_is_read_only_with_the_equaliser(tts_windows, db):
+    """An extreme mount (+-12 dB/octave) at 20 dB white noise."""
+    from edge_runtime import Receiver
+    from exporter import channel as ch
+
+    bundle, tx, _ = tts_windows
+    got = {}
+    for eq in (False, True):
+        ok = n_eq = 0
+        for i, t in enumerate(TEXTS[:4]):
+            x = tilt(np.concatenate([silence(0.5), tx.synthesize(t), silence(1.5)]), db)
+            noise = ch.colored_noise(len(x), "white", np.random.default_rng(i))
+            x = (x + noise * np.float32(np.sqrt(ch.active_power(x) / 100.0))).astype(np.float32)
+            rx = Receiver(bundle=bundle, equalize=eq)
+            ok += [m.text for m in feed_all(rx, x) if m.valid] == [t]
+            n_eq += rx.stats["equalized"]
+        got[eq] = (ok, n_eq > 0)
+    assert got[True] == (4, True)
+    assert got[False][0] <= 1 and not got[False][1]
