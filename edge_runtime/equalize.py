@@ -78,17 +78,27 @@ def bin_gains(db_per_oct: float, cfg: AudioConfig = AUDIO) -> np.ndarray:
 
 
 def equalized_logmel(x: np.ndarray, noise: np.ndarray | None = None,
-                     cfg: AudioConfig = AUDIO) -> tuple[np.ndarray, float]:
-    """(log-mel spectrogram of ``x``, the correction applied in dB/octave).
+                     cfg: AudioConfig = AUDIO) -> tuple[np.ndarray, float, bool]:
+    """(log-mel spectrogram of ``x``, the tilt correction applied in
+    dB/octave, whether the late tail was suppressed (:mod:`dereverb`)).
     ``noise``: mean mel power of the noise at x's gain (:func:`noise_mel`).
-    With no correction the spectrogram is exactly mel.logmel(x)."""
-    from .mel import power_to_logmel
+    With neither, the spectrogram is exactly mel.logmel(x)."""
+    from . import dereverb
 
     spec = stft(x, cfg)
     power = (spec.real**2 + spec.imag**2).astype(np.float32)
-    fix = correction(slope(power @ mel_filterbank(cfg).T, noise, cfg))
+    fb = mel_filterbank(cfg)
+    m = power @ fb.T
+    fix = correction(slope(m, noise, cfg))
+    # without the noise heard before the chirp a tail cannot be told from noise
+    late = noise is not None and dereverb.late_ratio(m, noise, cfg) >= dereverb.LATE_RATIO_GATE
     if fix:
         total = float(power.sum())
         power *= bin_gains(fix, cfg)[None, :]
         power *= np.float32(total / max(float(power.sum()), 1e-30))   # the level the ASR expects
-    return power_to_logmel(power, cfg), fix
+        m = power @ fb.T
+    if late:
+        m = dereverb.suppress(m, cfg)
+    m = np.asarray(m, dtype=np.float32)
+    m += np.float32(1.0)
+    return np.log(m, out=m), fix, late

@@ -319,7 +319,7 @@ class Receiver:
         self.reassembler = framing.Reassembler(dedupe_s=dedupe_s, retry_s=retry_s)
         self.stats = dict(detections=0, decodes=0, segments=0, valid=0, invalid=0,
                           recovered=0, corrected=0, not_for_us=0, refused=0, duplicates=0,
-                          acks=0, own=0, combined=0, equalized=0, matched=0, overflows=0, skipped_samples=0,
+                          acks=0, own=0, combined=0, equalized=0, dereverberated=0, matched=0, overflows=0, skipped_samples=0,
                           late=0)
         self._buf = np.zeros(0, np.float32)
         self._buf_start = 0            # absolute index of self._buf[0]
@@ -653,9 +653,9 @@ class Receiver:
             if self.equalize:
                 xn = normalize_rms(x)
                 gain2 = float(np.mean(xn.astype(np.float64) ** 2) / max(np.mean(x.astype(np.float64) ** 2), 1e-20))
-                feats, fix = equalize.equalized_logmel(xn, None if noise_mel is None else noise_mel * gain2)
-                if fix:
-                    self.stats["equalized"] += 1
+                feats, fix, late = equalize.equalized_logmel(xn, None if noise_mel is None else noise_mel * gain2)
+                self.stats["equalized"] += bool(fix)
+                self.stats["dereverberated"] += late
             else:
                 feats = logmel(normalize_rms(x))
             lp = np.asarray(self.bundle.asr_logits(feats), np.float32)

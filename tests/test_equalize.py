@@ -67,8 +67,8 @@ def test_slope_measures_a_tilt_through_noise(tts_windows, db):
 def test_ordinary_windows_are_left_exactly_alone(tts_windows):
     _, _, wins = tts_windows
     for w in wins:
-        feats, fix = equalize.equalized_logmel(w)
-        assert fix == 0.0
+        feats, fix, late = equalize.equalized_logmel(w)
+        assert fix == 0.0 and not late
         assert np.array_equal(feats, mel.logmel(w))
 
 
@@ -93,3 +93,53 @@ def test_a_strongly_tilted_message_is_read_only_with_the_equaliser(tts_windows, 
         got[eq] = (ok, n_eq > 0)
     assert got[True] == (4, True)
     assert got[False][0] <= 1 and not got[False][1]
+
+
+# ---------------------------------------------------------------------------- late reverberation
+def mel_power(x: np.ndarray) -> np.ndarray:
+    return (np.abs(mel.stft(x)) ** 2) @ mel.mel_filterbank().T
+
+
+def exp_tail(x: np.ndarray, rt60: float, rng) -> np.ndarray:
+    """Direct path + a diffuse tail of the direct path's energy (0 dB DRR)."""
+    from exporter import channel as ch
+
+    h = ch.exp_rir(rt60, delay_s=0.02, rng=rng)
+    y = np.convolve(x, h)[: len(x)]             # a window ends soon after the tokens
+    return (y * np.sqrt(np.mean(x**2) / np.mean(y**2))).astype(np.float32)
+
+
+@needs_models
+def test_late_ratio_sees_a_long_tail_and_nothing_else(tts_windows):
+    from edge_runtime import dereverb
+
+    _, _, wins = tts_windows
+    rng = np.random.default_rng(1)
+    for w in wins[:4]:
+        assert dereverb.late_ratio(mel_power(w)) < 0.05
+        wet = exp_tail(w, 2.5, rng)
+        assert dereverb.late_ratio(mel_power(wet)) >= dereverb.LATE_RATIO_GATE
+        # stationary noise as loud as the tokens, its floor known from before the chirp
+        noise = np.sqrt(np.mean(w**2)) * rng.standard_normal(len(w) + 8000).astype(np.float32)
+        assert dereverb.late_ratio(mel_power(w + noise[8000:]), equalize.noise_mel(noise[:8000])) \
+            < dereverb.LATE_RATIO_GATE
+        _, _, late = equalize.equalized_logmel(wet, equalize.noise_mel(1e-4 * noise[:8000]))
+        assert late
+
+
+def test_suppress_removes_the_late_tail_only():
+    from edge_runtime import dereverb
+
+    hop_s = mel.AUDIO.hop / mel.AUDIO.sample_rate
+    t = np.arange(300) * hop_s
+    direct = np.zeros(300)
+    direct[10] = 1.0
+    # the exponential tail the suppressor models, after a direct frame
+    tail = np.where(t > t[10], (1 - np.exp(-6.91 * 2 * hop_s / dereverb.RT60_S))
+                    * np.exp(-6.91 * 2 * (t - t[10]) / dereverb.RT60_S), 0.0)
+    m = np.repeat((direct + tail)[:, None], mel.AUDIO.n_mels, axis=1).astype(np.float32)
+    out = dereverb.suppress(m)
+    late = int(round(dereverb.LATE_AFTER_S / hop_s)) + 11
+    assert np.allclose(out[:late - 1], m[:late - 1])             # direct and early: untouched
+    assert np.all(out[late:60] <= dereverb.FLOOR * m[late:60] * 1.001)   # the late tail: down to the floor
+    assert np.all(out >= dereverb.FLOOR * m - 1e-9)
