@@ -91,8 +91,11 @@ def assemble(token_audio: np.ndarray, frame: FrameConfig = FRAME, cfg: AudioConf
 # (max over +-W/2, since s peaks at the strongest arrival, not the first) >=
 # REVERB_THRESHOLD. Both were set on simulated rooms and synthetic streams,
 # never on the measured rooms: shoebox 3 m / 5 m at real noise 5 dB score r
-# 0.42-0.56, token audio and the real noise recordings at most 0.36, and
-# none of the latter reaches both s >= 0.23 and r >= 0.40.
+# 0.42-0.56; token audio and the real noise recordings scored at most 0.36 in
+# that sample. In streams, token audio inside a message does pass now and then
+# (6 detections in 100 clean messages), so such detections carry
+# ``Detection.room`` and the receiver does not let them cut a window short;
+# the real noise recordings alone never pass (0 in 222 s).
 # --------------------------------------------------------------------------
 from dataclasses import dataclass  # noqa: E402
 
@@ -265,7 +268,7 @@ class PreambleScanner:
         self._c0 = 0
         self._n_cells = 0                # cells scored so far
         self._decided = 0                # cells < this are decided
-        self._info: dict[int, tuple[int, float, np.ndarray, bool]] = {}  # cell -> (pos, score, per-template)
+        self._info: dict[int, tuple[int, float, np.ndarray, bool]] = {}  # cell -> (pos, score, per-template, room)
         self._done = False
         self._lookback = int(round(FIRST_ARRIVAL_S * cfg.sample_rate / DECIM)) + 1
         self._tail = np.zeros(0)
