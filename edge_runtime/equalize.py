@@ -5,8 +5,8 @@ per octave; the ASR, trained on mild equalisation, reads a window tilted by
 more than ~3 dB/oct with many errors. The tokens spread their energy over the
 band evenly on average, so the long-term spectrum of a window of token audio
 has a stable slope (REFERENCE_DB_PER_OCT) whatever the message. The receiver
-measures the window's slope over its loud frames, after subtracting the noise
-it heard before the chirp, and, if it is more than DEADBAND_DB_PER_OCT away
+measures the window's slope over its frames with signal, after subtracting
+the noise it heard before the chirp, and, if it is more than DEADBAND_DB_PER_OCT away
 from the reference, tilts the window's STFT power back before the mel
 filterbank. Inside the deadband nothing changes, so ordinary channels are
 decoded exactly as before.
@@ -18,8 +18,9 @@ import numpy as np
 from .config import AUDIO, AudioConfig
 from .mel import mel_centers_hz, mel_filterbank, stft
 
-# Slope of the shipped TTS's token audio over 300-4000 Hz, dB per octave:
-# -1.23 +- 0.35 (sd) over 40 messages (half uniformly random payloads).
+# Slope of the shipped TTS's token audio over 300-4000 Hz, dB per octave, as
+# slope() measures it: -1.22 +- 0.43 (sd) over 30 messages (half uniformly
+# random payloads).
 # tests/test_equalize.py checks the shipped models against it.
 REFERENCE_DB_PER_OCT = -1.2
 DEADBAND_DB_PER_OCT = 2.5
