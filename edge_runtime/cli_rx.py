@@ -289,7 +289,10 @@ class AckingReceiver:
     message the receiver reported (the link's ACKs included, for the log)."""
 
     def __init__(self, core: Any, speaker: Any) -> None:
+        from .link import Playout
+
         self.core, self.speaker = core, speaker
+        self._playout = Playout(core, speaker, CHUNK_S)
 
     @property
     def stats(self) -> dict:
@@ -297,9 +300,7 @@ class AckingReceiver:
 
     def feed(self, chunk: np.ndarray) -> list:
         self.core.hear(chunk)
-        tr = self.core.next_transmission()
-        if tr is not None:
-            self.speaker.put(tr)
+        self._playout.step()
         return list(self.core.heard)
 
     def flush(self) -> list:

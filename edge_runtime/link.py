@@ -19,6 +19,11 @@ Protocol, per robot:
   duplicate (the first ACK may have been lost); the application sees it once.
   A receiver de-duplicates a retransmission by (sender, seq, payload)
   (:class:`framing.Reassembler`), so "acknowledged" implies "delivered".
+  The ACK that answers such a copy (so our earlier ACK was lost) is spoken
+  at the robust profile: three copies, which the sender's receiver averages
+  (rate fallback, as 802.11 lowers its rate on retries). A sender's ACK
+  deadline need not grow for it: a retry waits for idle air anyway, and an
+  ACK heard late still ends the wait.
 * **Matched ACKs.** A sender knows every symbol of the ACK it waits for, so
   its receiver also accepts a detection that holds that one frame with a few
   errors more than the FEC repairs (:mod:`edge_runtime.expect`; its own
@@ -26,18 +31,35 @@ Protocol, per robot:
 * **Listen before talk** (802.11's DCF, in seconds instead of microseconds).
   The air is busy while this robot's receiver has a detection in progress
   (a chirp was found), or the short-term energy is ``busy_db`` over the noise
-  floor (:class:`CarrierSense`). A data frame goes at once if the air has been
-  idle for ``difs_s``; otherwise it draws a backoff of 0..CW-1 slots, which
-  counts down only during idle air (after ``difs_s`` of it) and freezes while
-  someone talks (CW 32 slots of 0.1 s: two robots collide only if they
-  draw the same slot; no growth per retry, since most losses here are noise,
-  not collisions). An ACK that had to wait adds 0..3 slots, so two owed ACKs
-  do not answer on the same hop. After each of its own data frames
-  a robot draws a post-backoff, so a busy sender cannot hog the air. An ACK
-  waits only ``sifs_s`` of idle air, so it wins over new traffic.
+  floor (:class:`CarrierSense`). Time is divided into backoff *rounds* of
+  ``classes`` slots (4 of 0.1 s), laid from the latest chirp heard, which
+  every robot that heard it places to the sample; a robot starts only at the
+  start of its own slot of a round, number ``id % classes``, after ``difs_s``
+  of idle air. A data frame goes in the
+  first round if the air has been idle for ``difs_s`` (at once if it has been
+  idle for a whole round more); otherwise it draws a
+  backoff of 0..CW-1 rounds (CW 8), which counts down only during idle air and
+  freezes while someone talks. Two robots can start together only if they
+  share a slot number *and* a round, so robots numbered 1..4 never do (with
+  random slots, CW 32, two contenders met in the same slot 1 time in 32, and
+  with DCF's frozen counters that was 6-12 % of data frames on the benchmark
+  air). No growth per retry: most losses here are noise, not collisions. An
+  ACK that had to wait for the air also waits for its slot, so two owed ACKs
+  do not answer together. After each of its own data frames a robot draws a
+  post-backoff, so a busy sender cannot hog the air. An ACK waits only
+  ``sifs_s`` of idle air (plus its slot, all under ``difs_s``), so it wins
+  over new traffic.
+* **Undecided frames.** A detection the receiver is still decoding past the
+  longest frame after its chirp no longer makes the air busy (the receiver
+  keeps a failed one for itself), but its addressee may still be decoding it
+  and owe an ACK: until the receiver decides (and for at most ``nav_s`` more)
+  it reserves the air against our data (NAV), and an owed ACK does not go
+  while a later frame than the one it answers is undecided (it may be the
+  next segment of a frame whose start we could not sense).
 * **Yield.** A frame that has been handed to the speaker cannot be recalled;
   the caller may, in the transmission's lead silence, check :meth:`LinkCore.busy`
-  and abort (the simulation does; see ``Transmission.abortable_s``).
+  and abort (see ``Transmission.abortable_s``): :class:`Playout` does, for the
+  live :class:`Link` and ``artoo-rx --ack-device``, and so does the simulation.
 * A robot ignores its own transmissions (the receiver drops frames whose
   sender is this robot's id) and does not sense its own voice.
 """
@@ -47,7 +69,7 @@ import logging
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Iterator, Sequence
 
 import numpy as np
@@ -59,7 +81,7 @@ from .preamble import ChirpSensor, message_offset
 log = logging.getLogger(__name__)
 
 __all__ = ["LinkTiming", "CarrierSense", "Outgoing", "Transmission", "LinkCore",
-           "DeliveryReport", "DeliveryError", "Speaker", "Link", "frame_air_s"]
+           "DeliveryReport", "DeliveryError", "Speaker", "Playout", "Link", "frame_air_s"]
 
 SR = AUDIO.sample_rate
 HOP = AUDIO.hop
@@ -80,10 +102,13 @@ class LinkTiming:
 
     difs_s: float = 0.4        # idle air before a data frame (longer than a receiver's decode + sifs)
     sifs_s: float = 0.05       # idle air before an ACK
-    ack_jitter_slots: int = 4  # an ACK that had to wait for the air adds 0..3 slots (two owed ACKs)
-    slot_s: float = 0.1        # backoff slot: > sensing latency (3 hops) + audio buffering
-    cw_min: int = 32           # backoff window, slots (first try): two contenders collide in the same slot
-    cw_max: int = 32           # no growth: most losses are noise, not collisions, and a give-up stays < 30 s
+    # A slot must outlast the time to sense a talker who started one slot
+    # earlier (chirp head 40 ms + a 20 ms hop + the lead-silence check)
+    slot_s: float = 0.1
+    classes: int = 4           # slots per backoff round; a robot speaks in slot id % classes
+    slot_start_s: float = 0.04  # a robot starts within this of its slot's start (> one 20 ms audio step)
+    cw_min: int = 8            # backoff window, rounds (first try)
+    cw_max: int = 8            # no growth: most losses are noise, not collisions, and a give-up stays < 30 s
     ack_margin_s: float = 0.7  # ack wait = decode + sifs + ACK air time + decode + this
     ack_stale_s: float = 3.0   # an ACK not on the air this long after its message is dropped (the sender retries by then)
     echo_s: float = 0.1        # after our own transmission (its 0.15 s tail included): audio I/O latency
@@ -96,6 +121,11 @@ class LinkTiming:
     # robot, or one we could not read, the air stays reserved this long for
     # its ACK, whose receiver may need until the end of its detection to decode
     nav_s: float = 2.5
+    # rate fallback (802.11 lowers its rate on retries): the last try speaks
+    # every segment twice, which the receiver averages with each other and
+    # with the earlier tries (+3 dB). Twice, not three times: a send to a
+    # robot that is not there still gives up within 30 s. 1: never
+    last_try_copies: int = 2
 
 
 class CarrierSense:
@@ -154,6 +184,7 @@ class Outgoing:
     first_on_air_s: float | None = None
     done_s: float | None = None
     ack_deadline_s: float | None = None
+    repeated_audio: np.ndarray | None = field(default=None, repr=False)   # LinkTiming.last_try_copies
     done: threading.Event = field(default_factory=threading.Event, repr=False)
 
     @property
@@ -225,8 +256,10 @@ class _AckJob:
     seq: int
     authenticated: bool
     due_s: float               # stale after this
-    delay_s: float = 0.0       # extra idle time it waits (drawn once it had to defer)
+    after_s: float = 0.0       # chirp of the frame it answers (stream s)
+    delay_s: float = 0.0       # extra idle time it waits (its slot, once it had to defer)
     deferred: bool = False
+    robust: bool = False       # spoken at the robust profile (the answer to a retry)
 
 
 class LinkCore:
@@ -242,16 +275,21 @@ class LinkCore:
     ``match_acks``: while waiting, the receiver also looks for the exact ACK
     frame expected (:mod:`edge_runtime.expect`): at -7.5 dB mixed noise an ACK
     is then heard 87% of the time instead of 75%.
+    ``robust_acks``: the ACK that answers a copy of a message already
+    delivered (our earlier ACK was lost) is spoken at the robust profile,
+    three copies that the sender's receiver averages (rate fallback).
     """
 
     def __init__(self, tx: Any, rx: Any, *, ack: bool = True, retries: int = 3,
                  timing: LinkTiming = LinkTiming(), ack_fec: int = framing.DEFAULT_LEVEL,
-                 seed: int | None = None, match_acks: bool = True) -> None:
+                 seed: int | None = None, match_acks: bool = True, robust_acks: bool = True) -> None:
         if rx.my_id is None or int(rx.my_id) != int(tx.sender):
             raise ValueError(f"the receiver's my_id ({rx.my_id}) must be the transmitter's "
                              f"sender id ({tx.sender})")
         if retries < 0:
             raise ValueError(f"retries must be >= 0, got {retries}")
+        if timing.sifs_s + (timing.classes - 1) * timing.slot_s >= timing.difs_s:
+            raise ValueError("every ACK slot (sifs_s + slot) must end before difs_s: ACKs go first")
         self.tx, self.rx = tx, rx
         self.my_id = int(tx.sender)
         self.ack_enabled = bool(ack)
@@ -259,6 +297,7 @@ class LinkCore:
         self.t = timing
         self.ack_fec = int(ack_fec)
         self.match_acks = bool(match_acks)
+        self.robust_acks = bool(robust_acks)
         self.rng = np.random.default_rng(seed)
         self.sense = CarrierSense()
         self.chirps = ChirpSensor()
@@ -284,8 +323,11 @@ class LinkCore:
         self._busy = False
         self._frame_until = -1.0           # a frame we decoded early is on the air until then
         self._nav_until = -1.0             # no data frame of ours before then (LinkTiming.nav_s)
-        self._backoff: int | None = None   # slots left; None: none drawn
-        self._slot_clock = 0.0             # idle time accumulated towards the next slot
+        self._backoff: int | None = None   # rounds left; None: none drawn
+        self._slot = self.my_id % timing.classes
+        self._round_s = timing.classes * timing.slot_s
+        self._own_chirp_s = self._prev_own_chirp_s = 0.0   # chirp start of our latest transmission
+        self._round_clock = 0.0            # idle time counted towards the next round
         self.stats = dict(data_tx=0, ack_tx=0, retries=0, acknowledged=0, failed=0,
                           aborted=0, delivered=0, acks_heard=0, acks_stale=0)
 
@@ -342,10 +384,11 @@ class LinkCore:
             log.debug("ACK to %d for seq %d dropped (stale)", job.to, job.seq)
         if self.acks and self._busy and not self.acks[0].deferred:
             # someone else has the air: when it frees, other robots may owe
-            # ACKs too, so do not all answer on the same hop
+            # ACKs too, so answer in our own slot
             self.acks[0].deferred = True
-            self.acks[0].delay_s = self.t.slot_s * int(self.rng.integers(0, self.t.ack_jitter_slots))
-        if self.acks and idle >= self.t.sifs_s + self.acks[0].delay_s:
+            self.acks[0].delay_s = self.t.slot_s * self._slot
+        if (self.acks and idle >= self.t.sifs_s + self.acks[0].delay_s
+                and not self._undecided_after(self.acks[0].after_s)):
             job = self.acks.popleft()
             return self._start(Transmission(self._ack_wav(job), "ack", now, ack_job=job))
         head = self._head()
@@ -355,26 +398,31 @@ class LinkCore:
             self._give_up(head, now)
             return None
         if self._busy or now < self._nav_until:
-            # DCF: a frame that finds the air busy always backs off, even if an
-            # earlier backoff ran out (else every waiting robot goes at once)
-            if not self._backoff:
+            # DCF: a frame that finds the air busy backs off. One whose backoff
+            # already ran out keeps it: its slot is the rest of its count, so
+            # it goes first when the air frees, after lower slots at zero
+            if self._backoff is None:
                 self._draw_backoff(head.tries)
             return None
         idle = now - max(self._idle_since, self._nav_until)
-        if self._backoff is None and head.tries == 0 and idle >= self.t.difs_s:
-            return self._start_data(head, now)
-        if self._backoff is None:
+        if self._backoff is None and head.tries:
             self._draw_backoff(head.tries)
-        if self._backoff == 0 and idle >= self.t.difs_s:
+        if self._backoff is None and idle >= self.t.difs_s + self._round_s:
+            # a first try on an air idle for a whole round: anyone else with a
+            # backoff run out would have spoken in it (802.11's immediate access)
+            return self._start_data(head, now)
+        if not self._backoff and idle >= self.t.difs_s and self._in_my_slot():
+            # a first try that found the air idle, or a backoff that ran out
             self._backoff = None
             return self._start_data(head, now)
         return None
 
     def abort(self, tr: Transmission) -> None:
         """The caller stopped ``tr`` in its lead silence (nothing was heard of
-        it): it will be tried again after a backoff."""
+        it): it goes again in its slot once the air frees."""
         self.stats["aborted"] += 1
         self._talk_from = self._talk_until = -1.0
+        self._own_chirp_s = self._prev_own_chirp_s      # it never sounded
         if tr.kind == "ack":
             if tr.ack_job is not None:
                 self.acks.appendleft(tr.ack_job)   # still owed: after the other talker
@@ -385,7 +433,7 @@ class LinkCore:
         out.state = "queued"
         out.ack_deadline_s = None
         self.stats["data_tx"] -= 1
-        self._draw_backoff(out.tries)
+        self._backoff = 0         # a lower slot won this round: ours is next when the air frees
 
     def pending(self) -> bool:
         """Anything still to send or to wait for?"""
@@ -400,7 +448,25 @@ class LinkCore:
     def _draw_backoff(self, tries: int) -> None:
         cw = min(self.t.cw_max, int(round(self.t.cw_min * 1.5 ** max(0, int(tries)))))
         self._backoff = int(self.rng.integers(0, cw))
-        self._slot_clock = 0.0
+        self._round_clock = 0.0
+
+    def _in_my_slot(self) -> bool:
+        """Is now the start of our slot of a round? Rounds are laid from the
+        latest chirp start heard (or our own), an instant every robot that
+        heard it shares to the sample; each robot's own idle time would not
+        do: when its busy state ends depends on what its receiver decoded."""
+        det = self.rx.recent_chirps
+        ref = max(det[-1] if det else 0.0, self._own_chirp_s)
+        phase = (self.now - ref) % self._round_s - self._slot * self.t.slot_s
+        # start early in the slot: the next robot's slot begins slot_s later
+        return -1e-6 <= phase < self.t.slot_start_s
+
+    def _undecided_after(self, t_s: float) -> bool:
+        """Is a detection of a frame later than ``t_s`` still being decoded
+        (at most ``max_frame + nav_s`` after its chirp)?"""
+        now = self.now
+        return any(c > t_s + 0.3 and now - c < self._max_frame_s + self.t.nav_s
+                   and not self._own(c) for c in self.rx.pending_chirps)
 
     def _own(self, t: float) -> bool:
         """Is what the microphone hears at ``t`` our own voice? Not in a
@@ -409,6 +475,7 @@ class LinkCore:
 
     def _start(self, tr: Transmission) -> Transmission:
         self._talk_from = tr.start_s + tr.abortable_s
+        self._prev_own_chirp_s, self._own_chirp_s = self._own_chirp_s, tr.start_s + FRAME.lead_s
         self._talk_until = tr.end_s
         self.stats["ack_tx" if tr.kind == "ack" else "data_tx"] += 1
         return tr
@@ -420,7 +487,10 @@ class LinkCore:
         out.state = "on_air"
         if out.first_on_air_s is None:
             out.first_on_air_s = now
-        tr = Transmission(out.audio, "data", now, outgoing=out)
+        audio = out.audio
+        if out.tries == self.retries + 1 and self.retries and self.t.last_try_copies > 1:
+            audio = self._repeated_audio(out)
+        tr = Transmission(audio, "data", now, outgoing=out)
         end = tr.end_s
         if out.reliable:
             out.ack_deadline_s = end + self.ack_timeout_s
@@ -436,6 +506,29 @@ class LinkCore:
         self._draw_backoff(0)
         log.debug("data seq %d to %s, try %d, %.2f s", out.seq, out.to, out.tries, tr.duration_s)
         return self._start(tr)
+
+    def _repeated_audio(self, out: Outgoing) -> np.ndarray:
+        """``out``'s frame (same seq and FEC) with every segment spoken
+        ``last_try_copies`` times, as the robust profile speaks it; its own
+        audio if its profile repeats already or the models lack robust."""
+        if out.repeated_audio is None:
+            prof = getattr(self.tx, "profile", ACK_PROFILE)
+            if prof.copies >= self.t.last_try_copies or not self._robust_declared():
+                out.repeated_audio = out.audio
+            else:
+                last = self.tx.last_seq
+                self.tx.profile = replace(profiles.get("robust"), copies=self.t.last_try_copies,
+                                          length_scale=prof.length_scale, fec=prof.fec)
+                try:
+                    out.repeated_audio = self.tx.synthesize_ids(out.ids, to=out.to, seq=out.seq)
+                finally:
+                    self.tx.profile, self.tx.last_seq = prof, last
+        return out.repeated_audio
+
+    def _robust_declared(self) -> bool:
+        """Do the models decode the robust profile (every receiver runs them)?"""
+        known = getattr(getattr(self.tx, "bundle", None), "profiles", None)
+        return known is None or "robust" in known
 
     def _expire(self, now: float) -> None:
         head = self._head()
@@ -469,11 +562,13 @@ class LinkCore:
         out.done.set()
 
     def _ack_wav(self, job: _AckJob) -> np.ndarray:
-        key = (job.to, job.seq, job.authenticated)
+        robust = job.robust and self._robust_declared()
+        key = (job.to, job.seq, job.authenticated, robust)
         wav = self._ack_audio.get(key)
         if wav is None:
             fec, self.tx.fec = self.tx.fec, self.ack_fec
-            prof, self.tx.profile = getattr(self.tx, "profile", ACK_PROFILE), ACK_PROFILE
+            prof = getattr(self.tx, "profile", ACK_PROFILE)
+            self.tx.profile = profiles.get("robust") if robust else ACK_PROFILE
             try:
                 wav = self.tx.synthesize_ids(framing.ack_payload(job.seq, job.authenticated),
                                              to=job.to, seq=0)
@@ -507,7 +602,11 @@ class LinkCore:
                 auth = self.tx.key is not None   # with a key only verified messages get here
                 job = next((j for j in self.acks if j.to == m.sender and j.seq == m.seq), None)
                 if job is None:
-                    self.acks.append(_AckJob(m.sender, int(m.seq), auth, now + self.t.ack_stale_s))
+                    # a copy of a message we delivered before: our ACK was lost,
+                    # so this one is spoken at the robust profile (rate fallback)
+                    self.acks.append(_AckJob(m.sender, int(m.seq), auth, now + self.t.ack_stale_s,
+                                             after_s=float(m.start_s),
+                                             robust=not m.valid and self.robust_acks))
                 else:
                     # another copy (a robust profile's next one, or a retry):
                     # the sender is still talking, so the owed ACK is not stale
@@ -529,8 +628,14 @@ class LinkCore:
         """Advance the idle/busy state and the backoff over the hops just heard."""
         # a detection in progress holds the air for at most the longest frame
         # after its chirp (the receiver keeps a failed one longer, for itself)
-        pending = not self._own(t0) and any(
-            self.now - c < self._max_frame_s for c in self.rx.pending_chirps)
+        chirps = self.rx.pending_chirps
+        pending = not self._own(t0) and any(self.now - c < self._max_frame_s for c in chirps)
+        # past that, a detection still undecided keeps our data off the air
+        # (its addressee may owe an ACK; see the module doc), for at most nav_s
+        undecided = [c + self._max_frame_s + self.t.nav_s for c in chirps
+                     if c + self._max_frame_s <= self.now and not self._own(c)]
+        if undecided and not self._own(t0):
+            self._nav_until = max(self._nav_until, min(self.now, max(undecided)))
         # a sensed onset holds the air until the receiver has its detection
         # (then ``pending`` speaks for it) or chirp_hold_s has passed
         now = self.now
@@ -552,17 +657,19 @@ class LinkCore:
             busy = (eb or pending or t < self._frame_until or t < self.rx.more_until
                     or self._own(t))
             if busy:
-                if not self._busy:
-                    self._slot_clock = 0.0
                 self._busy = True
                 continue
             if self._busy:
                 self._busy = False
                 self._idle_since = t
+            # a backoff counts rounds of idle air after difs_s, the part of a
+            # round an idle spell leaves kept for the next (idle spells on a
+            # busy air are mostly shorter than a round: counting only whole
+            # ones starved the robots that had drawn a long backoff)
             if self._backoff and t - max(self._idle_since, self._nav_until) >= self.t.difs_s:
-                self._slot_clock += hop_s
-                if self._slot_clock >= self.t.slot_s - 1e-9:
-                    self._slot_clock = 0.0
+                self._round_clock += hop_s
+                if self._round_clock >= self._round_s - 1e-9:
+                    self._round_clock -= self._round_s
                     self._backoff -= 1
         if not flags and pending and not self._busy:
             self._busy = True
@@ -624,6 +731,40 @@ class Speaker:
                     self._busy = False
 
 
+class Playout:
+    """Plays a :class:`LinkCore`'s transmissions on a :class:`Speaker` with
+    the yield rule of the simulation: a transmission is held, listening,
+    for its lead silence, and aborted if someone else starts meanwhile;
+    otherwise what follows the lead goes to the speaker (whose playback adds
+    its own start-up silence; with audio steps as long as the lead, nothing
+    is held). Two robots whose slots are one slot apart
+    then do not both speak: the later one hears the earlier one's chirp
+    before its own would sound. Call :meth:`step` after each
+    :meth:`LinkCore.hear`."""
+
+    def __init__(self, core: LinkCore, speaker: Any, chunk_s: float = 0.02) -> None:
+        self.core, self.speaker, self.chunk_s = core, speaker, float(chunk_s)
+        self._held: Transmission | None = None
+
+    def step(self) -> None:
+        tr = self._held
+        if tr is None:
+            tr = self.core.next_transmission()
+            if tr is None:
+                return
+            self._held = tr
+        lead_end = tr.start_s + tr.abortable_s
+        if self.core.busy() and self.core.now < lead_end:
+            self.core.abort(tr)          # someone else began: nothing of ours has sounded
+            self._held = None
+        elif self.core.now + self.chunk_s >= lead_end:
+            # the lead we listened through is not played (the chirp keeps its time)
+            waited = int(round(min(max(self.core.now - tr.start_s, 0.0), tr.abortable_s) * SR))
+            self.speaker.put(Transmission(tr.audio[waited:], tr.kind, self.core.now, tr.outgoing,
+                                          tr.abortable_s - waited / SR, tr.ack_job))
+            self._held = None
+
+
 class Link:
     """A robot's two-way link on real audio devices.
 
@@ -663,6 +804,7 @@ class Link:
                       replay_state=replay_state)
         self.core = LinkCore(tx, rx, ack=ack, retries=retries, timing=timing)
         self.speaker = Speaker(spk_idx, volume, play=play)   # play: e.g. PlayLock.wrap
+        self._playout = Playout(self.core, self.speaker, self.CHUNK_S)
         self._lock = threading.Condition()
         self._inbox: deque[Any] = deque()
         self._stop = threading.Event()
@@ -733,9 +875,7 @@ class Link:
                 continue
             with self._lock:
                 got = self.core.hear(chunk)
-                tr = self.core.next_transmission()
+                self._playout.step()
                 if got:
                     self._inbox.extend(got)
                 self._lock.notify_all()
-            if tr is not None:
-                self.speaker.put(tr)

@@ -320,7 +320,9 @@ class Receiver:
         self.stats = dict(detections=0, decodes=0, segments=0, valid=0, invalid=0,
                           recovered=0, corrected=0, not_for_us=0, refused=0, duplicates=0,
                           acks=0, own=0, combined=0, equalized=0, dereverberated=0, matched=0, overflows=0, skipped_samples=0,
-                          late=0)
+                          late=0, stale_combined=0)
+        # per sender: (chirp sample, seq) of its latest data frame heard (_superseded)
+        self._heard_data: dict[int, tuple[int, int]] = {}
         self._buf = np.zeros(0, np.float32)
         self._buf_start = 0            # absolute index of self._buf[0]
         self._end = 0                  # absolute index just past the last sample
@@ -754,15 +756,16 @@ class Receiver:
         # this frame need not be the newest failure): by correlation
         horizon = p.chirp_start - int(self.combine_s * SR)
 
-        def scored(pool: deque) -> list[tuple[float, int, int, np.ndarray]]:
-            """(score, lag, index in pool, audio) of the pool's recent windows."""
-            return [(*_align(cur_audio, audio)[::-1], i, audio) for i, (t_old, audio) in enumerate(pool)
+        def scored(pool: deque) -> list[tuple[float, int, int, np.ndarray, int]]:
+            """(score, lag, index in pool, audio, chirp) of the pool's recent windows."""
+            return [(*_align(cur_audio, audio)[::-1], i, audio, t_old)
+                    for i, (t_old, audio) in enumerate(pool)
                     if t_old >= horizon and len(audio) >= HOP * 4]
 
         cand = scored(self._failed)
         # a decoded copy only when it is surely this frame (else a stray
         # detection would read as a copy of it: a duplicate, and a needless ACK)
-        cand += [(sc, lag, -1, audio) for sc, lag, _, audio in scored(self._decoded) if sc >= DECODED_MATCH]
+        cand += [(sc, lag, -1, audio, t) for sc, lag, _, audio, t in scored(self._decoded) if sc >= DECODED_MATCH]
         best = sorted(cand, key=lambda c: -c[0])[: framing.COMBINE_WINDOWS]
         groups = [[c] for c in best] + ([best] if len(best) >= 2 else [])
         for group in groups[: framing.COMBINED_READS]:
@@ -773,6 +776,13 @@ class Receiver:
             att = self._read(p, lp, lp.argmax(axis=1), n_real, cur.length, cur.shift, full=True)
             if att.segment is None and self._expected and att.logp is not None:
                 att = self._match(p, att)       # an expected ACK (counted in expect.false_match_bound)
+            if att.segment is not None and self._superseded(att.segment, max(c[4] for c in group), p):
+                # the old copies read alone through a different frame: that
+                # message is not on the air now (its sender has moved on)
+                self.stats["stale_combined"] += 1
+                log.debug("combined read at %.2f s is an older message of robot %d: dropped",
+                          p.chirp_start / SR, att.segment.sender)
+                continue
             if att.segment is not None:
                 used = {c[2] for c in group} - {-1}
                 self._failed = deque((f for i, f in enumerate(self._failed) if i not in used),
@@ -782,6 +792,14 @@ class Receiver:
                           p.chirp_start / SR, len(group))
                 return att
         return None
+
+    def _superseded(self, seg: Any, newest_copy: int, p: _Pending) -> bool:
+        """Has ``seg``'s sender been heard with another data frame (another
+        seq) since the newest earlier copy a combined read used? A sender
+        repeats its message until it moves on (one in flight; its ACKs to
+        others do not count), so a read of older copies is then stale."""
+        last = self._heard_data.get(seg.sender)
+        return last is not None and last[1] != seg.seq and newest_copy < last[0] < p.chirp_start
 
     def _read(self, p: _Pending, lp: np.ndarray, best: np.ndarray, n_real: int, n: int,
               shift: int, full: bool = False) -> _Attempt:
@@ -908,6 +926,7 @@ class Receiver:
             return []
         if seg.count == 1 and framing.parse_ack(seg.payload) is not None:
             return self._ack(p, att, seg)
+        self._heard_data[seg.sender] = (p.chirp_start, seg.seq)
         if self.my_id is not None and seg.dest not in (self.my_id, framing.BROADCAST) and seg.last:
             self.nav_events.append(att.end / SR)
         key = (seg.sender, seg.seq % framing.SEQ_MOD)
@@ -926,11 +945,12 @@ class Receiver:
                   seg.index + 1, seg.count, seg.sender, seg.seq, p.chirp_start / SR,
                   len(seg.payload), seg.corrected)
         msg = self.reassembler.add(seg, p.token_start / SR, report_duplicates=True)
+        if not seg.last:
+            # the next segment follows after the inter-segment gap: the air is
+            # not free for a link's ACK in between (see more_until), even when
+            # this segment completed the message with an earlier copy's others
+            self.more_until = max(self.more_until, att.end / SR + self.segment_gap_s)
         if msg is None:
-            if not seg.last:
-                # the next segment follows after the inter-segment gap: the air
-                # is not free for a link's ACK in between (see more_until)
-                self.more_until = max(self.more_until, att.end / SR + self.segment_gap_s)
             return []
         if msg.duplicate:
             info = {seg.index: info[seg.index]}

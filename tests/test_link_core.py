@@ -54,6 +54,9 @@ def test_lost_ack_means_retransmission_delivered_once(bundle):
     assert dropped and out.state == "acknowledged" and out.tries == 2
     assert [m.text for _, m in rs[1].got] == ["<GOTO> bay 3"]
     assert rs[1].core.rx.stats["duplicates"] == 1 and rs[1].core.stats["ack_tx"] == 2
+    # the ACK of the copy is spoken at the robust profile: three copies
+    first, second = [o for o in air.on_air if o.kind == "ack"]
+    assert len(second.audio) > 3 * len(first.audio)
 
 
 def test_no_such_robot_gives_up_after_retries(bundle):
@@ -161,3 +164,118 @@ def test_robust_send_is_acknowledged_after_its_last_copy(bundle):
     ack = next(o for o in air.on_air if o.kind == "ack")
     data = next(o for o in air.on_air if o.kind == "data")
     assert ack.start >= data.start + len(data.audio) - bl.TAIL     # after the last copy
+
+
+def test_robots_one_to_four_never_start_in_the_same_slot(bundle):
+    """Four robots, all with something to send at once, again and again on a
+    quiet air: each speaks only in its slot (id % 4) of a round laid from the
+    latest chirp, so no two data frames ever overlap and all are acknowledged."""
+    t = LinkTiming()
+    ids = (1, 2, 3, 4)
+    rs = [bl.make_robot(i, bundle, [(ids[(k + 1) % 4], vocab.encode(w)) for w in ("<STOP>", "hi", "<GO>")],
+                        True, 0, t) for k, i in enumerate(ids)]
+    air = bl.Air(120.0, 0.0, 0)
+    bl.simulate(rs, air, 115.0, progress=False)
+    assert all(o.state == "acknowledged" for r in rs for o in r.sent) and sum(len(r.sent) for r in rs) == 12
+    hit, n, pairs = bl.collisions(air)
+    assert hit == 0, pairs
+    # every data frame started at its robot's slot of a round laid from the
+    # latest chirp before it (one-segment messages: one chirp each)
+    played = [o for o in air.on_air if not o.aborted]
+    chirps = sorted((o.start + bl.LEAD) / bl.SR for o in played)
+    for o in played:
+        if o.kind != "data":
+            continue
+        s = o.start / bl.SR
+        ref = max((c for c in chirps if c < s), default=None)
+        if ref is None:
+            continue
+        phase = (s - ref) % (t.classes * t.slot_s) - (o.robot % t.classes) * t.slot_s
+        assert -1e-6 <= phase < t.slot_start_s, (o.robot, s, ref)
+
+
+class _FakeCore:
+    def __init__(self, tr):
+        self.now, self._tr, self.aborted, self.is_busy = 0.0, tr, [], False
+
+    def next_transmission(self):
+        tr, self._tr = self._tr, None
+        return tr
+
+    def busy(self):
+        return self.is_busy
+
+    def abort(self, tr):
+        self.aborted.append(tr)
+
+
+class _FakeSpeaker(list):
+    def put(self, tr):
+        self.append(tr)
+
+
+def _lead_tr():
+    from edge_runtime.config import FRAME
+    from edge_runtime.link import Transmission
+
+    lead = int(round(FRAME.lead_s * bl.SR))
+    return Transmission(np.concatenate([np.zeros(lead, np.float32), np.ones(800, np.float32)]),
+                        "data", 0.0), lead
+
+
+def test_playout_listens_through_the_lead_then_plays_the_rest():
+    from edge_runtime.link import Playout
+
+    tr, lead = _lead_tr()
+    core, spk = _FakeCore(tr), _FakeSpeaker()
+    p = Playout(core, spk, chunk_s=0.02)
+    for k in range(10):
+        core.now = k * 0.02
+        p.step()
+    assert len(spk) == 1 and not core.aborted
+    played = spk[0].audio
+    # released one step before the lead ends; the silence listened through is cut
+    assert 800 < len(played) <= 800 + 0.02 * bl.SR + 1 and played[-800:].min() == 1.0
+
+
+def test_playout_yields_when_someone_starts_in_the_lead():
+    from edge_runtime.link import Playout
+
+    tr, _ = _lead_tr()
+    core, spk = _FakeCore(tr), _FakeSpeaker()
+    p = Playout(core, spk, chunk_s=0.02)
+    p.step()
+    core.now, core.is_busy = 0.04, True
+    p.step()
+    assert core.aborted == [tr] and not spk
+
+
+def test_playout_with_steps_as_long_as_the_lead_holds_nothing():
+    from edge_runtime.config import FRAME
+    from edge_runtime.link import Playout
+
+    tr, _ = _lead_tr()
+    core, spk = _FakeCore(tr), _FakeSpeaker()
+    Playout(core, spk, chunk_s=FRAME.lead_s).step()
+    assert len(spk) == 1 and len(spk[0].audio) == len(tr.audio)
+
+
+def test_a_combined_read_of_a_superseded_message_is_dropped():
+    """Old failed copies of robot 2's seq 14, read through a later detection
+    of some other frame, decode as seq 14; but robot 2 has since been heard
+    with seq 0, and a sender repeats a message only until it moves on, so the
+    read is stale (it was delivered out of order once on the benchmark air)."""
+    from types import SimpleNamespace
+
+    from edge_runtime.receiver import Receiver
+
+    rx = Receiver.__new__(Receiver)          # only the bookkeeping _superseded reads
+    rx._heard_data = {2: (int(610.3 * bl.SR), 0)}
+    p = SimpleNamespace(chirp_start=int(623.3 * bl.SR))
+    old = int(595.0 * bl.SR)
+    assert rx._superseded(SimpleNamespace(sender=2, seq=14), old, p)
+    # the same message (a retry read with its earlier copies), another
+    # sender, or copies newer than what was heard: not stale
+    assert not rx._superseded(SimpleNamespace(sender=2, seq=0), old, p)
+    assert not rx._superseded(SimpleNamespace(sender=3, seq=14), old, p)
+    assert not rx._superseded(SimpleNamespace(sender=2, seq=14), int(615.0 * bl.SR), p)
