@@ -37,7 +37,7 @@ Protocol, per robot:
   start of its own slot of a round, number ``id % classes``, after ``difs_s``
   of idle air. A data frame goes in the
   first round if the air has been idle for ``difs_s`` (at once if it has been
-  idle for a whole round more); otherwise it draws a
+  idle for a whole round more and no backoff is pending); otherwise it draws a
   backoff of 0..CW-1 rounds (CW 8), which counts down only during idle air and
   freezes while someone talks. Two robots can start together only if they
   share a slot number *and* a round, so robots numbered 1..4 never do (with
@@ -408,8 +408,9 @@ class LinkCore:
         if self._backoff is None and head.tries:
             self._draw_backoff(head.tries)
         if self._backoff is None and idle >= self.t.difs_s + self._round_s:
-            # a first try on an air idle for a whole round: anyone else with a
-            # backoff run out would have spoken in it (802.11's immediate access)
+            # a first try, with no backoff pending, on an air idle for a whole
+            # round: anyone else at zero would have spoken in it (802.11's
+            # immediate access; waiting for our slot cost quiet air 0.2 s)
             return self._start_data(head, now)
         if not self._backoff and idle >= self.t.difs_s and self._in_my_slot():
             # a first try that found the air idle, or a backoff that ran out
@@ -671,6 +672,12 @@ class LinkCore:
                 if self._round_clock >= self._round_s - 1e-9:
                     self._round_clock -= self._round_s
                     self._backoff -= 1
+                    if not self._backoff and self._head() is None:
+                        # a post-backoff run out with nothing to send: the next
+                        # frame may take immediate access (802.11). Not with a
+                        # frame waiting: robots whose idle time ends together
+                        # would then start together, off their slots
+                        self._backoff = None
         if not flags and pending and not self._busy:
             self._busy = True
 

@@ -180,9 +180,11 @@ def test_robots_one_to_four_never_start_in_the_same_slot(bundle):
     hit, n, pairs = bl.collisions(air)
     assert hit == 0, pairs
     # every data frame started at its robot's slot of a round laid from the
-    # latest chirp before it (one-segment messages: one chirp each)
+    # latest chirp before it (one-segment messages: one chirp each), unless
+    # the air had been idle for difs_s and a whole round (immediate access)
     played = [o for o in air.on_air if not o.aborted]
     chirps = sorted((o.start + bl.LEAD) / bl.SR for o in played)
+    in_slot = 0
     for o in played:
         if o.kind != "data":
             continue
@@ -191,7 +193,12 @@ def test_robots_one_to_four_never_start_in_the_same_slot(bundle):
         if ref is None:
             continue
         phase = (s - ref) % (t.classes * t.slot_s) - (o.robot % t.classes) * t.slot_s
-        assert -1e-6 <= phase < t.slot_start_s, (o.robot, s, ref)
+        quiet_since = max((p.start + len(p.audio)) / bl.SR for p in played if p.start < o.start)
+        if s - quiet_since >= t.difs_s + t.classes * t.slot_s:
+            continue
+        assert -0.005 <= phase < t.slot_start_s + 0.005, (o.robot, s, ref)   # chirps as detected
+        in_slot += 1
+    assert in_slot >= 4          # the contended starts
 
 
 class _FakeCore:
