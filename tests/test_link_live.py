@@ -116,5 +116,5 @@ def test_three_robots_reliable_on_shared_air(tmp_path, loopback):
           f"{np.median(lat):.2f} s p95 {np.percentile(lat, 95):.2f} s; tries {dict(sorted(tries.items()))}")
     # On this mild air nearly everything gets through within 4 tries (the
     # >= 99.5% target is measured by benchmarks/bench_link.py; a live run
-    # also has PulseAudio's latency and no lead-silence yield).
+    # also has PulseAudio's latency, which the lead-silence yield must absorb).
     assert len(acked) >= 0.9 * len(sent), f"only {len(acked)} of {len(sent)} acknowledged"
