@@ -517,14 +517,21 @@ class LinkCore:
             if prof.copies >= self.t.last_try_copies or not self._robust_declared():
                 out.repeated_audio = out.audio
             else:
-                last = self.tx.last_seq
-                self.tx.profile = replace(profiles.get("robust"), copies=self.t.last_try_copies,
-                                          length_scale=prof.length_scale, fec=prof.fec)
-                try:
-                    out.repeated_audio = self.tx.synthesize_ids(out.ids, to=out.to, seq=out.seq)
-                finally:
-                    self.tx.profile, self.tx.last_seq = prof, last
+                twice = replace(profiles.get("robust"), copies=self.t.last_try_copies,
+                                length_scale=prof.length_scale)
+                out.repeated_audio = self._synthesize_as(twice, self.tx.fec, out.ids, out.to, out.seq)
         return out.repeated_audio
+
+    def _synthesize_as(self, profile: profiles.Profile, fec: int, ids: Sequence[int],
+                       to: int | None, seq: int) -> np.ndarray:
+        """``ids`` framed with ``seq`` at ``fec`` and spoken at ``profile``,
+        leaving the transmitter's own profile, FEC and last seq as they were."""
+        saved = (getattr(self.tx, "profile", ACK_PROFILE), self.tx.fec, self.tx.last_seq)
+        self.tx.profile, self.tx.fec = profile, fec
+        try:
+            return self.tx.synthesize_ids(ids, to=to, seq=seq)
+        finally:
+            self.tx.profile, self.tx.fec, self.tx.last_seq = saved
 
     def _robust_declared(self) -> bool:
         """Do the models decode the robust profile (every receiver runs them)?"""
@@ -567,14 +574,8 @@ class LinkCore:
         key = (job.to, job.seq, job.authenticated, robust)
         wav = self._ack_audio.get(key)
         if wav is None:
-            fec, self.tx.fec = self.tx.fec, self.ack_fec
-            prof = getattr(self.tx, "profile", ACK_PROFILE)
-            self.tx.profile = profiles.get("robust") if robust else ACK_PROFILE
-            try:
-                wav = self.tx.synthesize_ids(framing.ack_payload(job.seq, job.authenticated),
-                                             to=job.to, seq=0)
-            finally:
-                self.tx.fec, self.tx.profile = fec, prof
+            wav = self._synthesize_as(profiles.get("robust") if robust else ACK_PROFILE, self.ack_fec,
+                                      framing.ack_payload(job.seq, job.authenticated), job.to, 0)
             if len(self._ack_audio) > 32:
                 self._ack_audio.clear()
             self._ack_audio[key] = wav
