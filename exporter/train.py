@@ -58,6 +58,8 @@ from .models import ASR, TTS, ASRConfig, TTSConfig, count_params
 
 log = logging.getLogger("artoo.train")
 FPT = AUDIO.frames_per_token
+# --p-room's image-source responses, drawn once per process (main): training and validation banks.
+ROOMS: dict[str, list[np.ndarray]] = {"train": [], "val": []}
 
 
 # ----------------------------------------------------------------------------- schedule
@@ -101,8 +103,10 @@ def tts_mels(tts: TTS, seqs: list[list[int]]) -> list[np.ndarray]:
 
 
 @torch.no_grad()
-def validate(tts: TTS | None, asr: ASR, seqs: list[list[int]], fe: TorchFrontEnd, seed: int = 7) -> dict[str, float]:
-    """Quick CERs on the val split (framed sequences, corpus-level)."""
+def validate(tts: TTS | None, asr: ASR, seqs: list[list[int]], fe: TorchFrontEnd, seed: int = 7,
+             rooms: list[np.ndarray] | None = None) -> dict[str, float]:
+    """Quick CERs on the val split (framed sequences, corpus-level); with
+    ``rooms``, also the TTS's audio through sample_room_channel over them."""
     asr.eval()
     res: dict[str, float] = {}
     rng = np.random.default_rng(seed)
@@ -117,6 +121,9 @@ def validate(tts: TTS | None, asr: ASR, seqs: list[list[int]], fe: TorchFrontEnd
         wavs = [ch.peak_normalize(fe.griffin_lim(torch.from_numpy(m)[None])[0].numpy()) for m in mels]
         for name, p in conds.items():
             res[f"tts_wav_{name}"] = corpus_cer(seqs, greedy(asr, [receive_window(w, p, rng) for w in wavs]))
+        if rooms:
+            rrng = np.random.default_rng(seed + 1)
+            res["tts_wav_room"] = corpus_cer(seqs, greedy(asr, [receive_window(w, ch.sample_room_channel(rrng, rooms), rrng) for w in wavs]))
         tts.train()
     asr.train()
     return res
@@ -146,6 +153,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
     p.add_argument("--workers", type=int, default=1, help="data worker processes (0 = build batches inline)")
     p.add_argument("--calibrate-steps", type=int, default=2000, help="duration-predictor calibration steps after training (0 = skip)")
+    p.add_argument("--init", type=Path, default=None,
+                   help="warm start: take both networks' weights (and shapes) from this checkpoint, e.g. models/artoo.pt; "
+                        "pair with --phase0 0 --phase1 0 to re-co-train in phase 2 from the first step")
+    p.add_argument("--p-room", type=float, default=0.0,
+                   help="fraction of the waveform-path items sent through channel.sample_room_channel "
+                        "(image-source shoeboxes 0.5-5 m, a small speaker, noise down to -10 dB) instead of sample_channel; "
+                        "adds a 'tts_wav_room' validation row to the score")
+    p.add_argument("--rooms", type=int, default=300, help="image-source responses drawn once for --p-room")
+    p.add_argument("--random-frac", type=float, default=0.0,
+                   help="uniformly random payloads added to the training messages, as a fraction of them")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -190,6 +207,12 @@ def check_args(args: argparse.Namespace) -> int | None:
     if args.steps < 1 or args.batch_size < 1:
         print("artoo-train: --steps and --batch-size must be positive", file=sys.stderr)
         return 2
+    if args.init is not None and not args.init.is_file():
+        print(f"artoo-train: --init {args.init}: no such checkpoint", file=sys.stderr)
+        return 2
+    if not 0.0 <= args.p_room <= 1.0 or args.random_frac < 0:
+        print("artoo-train: --p-room must be in [0, 1] and --random-frac >= 0", file=sys.stderr)
+        return 2
     if args.device == "cuda" and not torch.cuda.is_available():
         print("artoo-train: --device cuda but CUDA is not available", file=sys.stderr)
         return 2
@@ -209,8 +232,15 @@ def placement(args: argparse.Namespace) -> Placement:
 
 
 def build_models(args: argparse.Namespace, dev: torch.device) -> Models:
-    tts = TTS(TTSConfig()).to(dev)
-    asr = ASR(ASRConfig()).to(dev)
+    tts_cfg, asr_cfg, init = TTSConfig(), ASRConfig(), None
+    if args.init is not None:
+        init = torch.load(args.init, map_location="cpu", weights_only=False)
+        tts_cfg, asr_cfg = TTSConfig(**init["tts_cfg"]), ASRConfig(**init["asr_cfg"])
+    tts = TTS(tts_cfg).to(dev)
+    asr = ASR(asr_cfg).to(dev)
+    if init is not None:
+        tts.load_state_dict(init["tts"]); asr.load_state_dict(init["asr"])
+        log.info("warm start from %s (its step %s)", args.init, init.get("step"))
     opt_tts = torch.optim.AdamW(tts.parameters(), lr=args.lr_tts, weight_decay=1e-2)
     opt_asr = torch.optim.AdamW(asr.parameters(), lr=args.lr_asr, weight_decay=1e-2)
     sch_tts = torch.optim.lr_scheduler.LambdaLR(opt_tts, lr_lambda(args.warmup, args.steps))
@@ -258,7 +288,8 @@ def wav_losses(args: argparse.Namespace, m: Models, mel: torch.Tensor, mel_a: to
     for i in range(nw):
         n = int(mel_len[i])
         wav = ch.peak_normalize(gl[i, : (n - 1) * AUDIO.hop].numpy())
-        p = ch.sample_channel(rng, (-8.0, 30.0))
+        p = (ch.sample_room_channel(rng, ROOMS["train"]) if args.p_room > 0 and rng.random() < args.p_room
+             else ch.sample_channel(rng, (-8.0, 30.0)))
         rx_mels.append(receive_window(wav, p, rng))
         ste_ok.append(abs(p.drift) < 1e-9)
     rx_t, rx_len = pad_stack(rx_mels)
@@ -345,9 +376,10 @@ def record_step(args: argparse.Namespace, m: Models, out: Path, metrics_f, rec: 
     """Main process, after a step: validate when due (best.pt if the score
     improved), append the metrics line, write last.pt when due; the best score."""
     if step % args.val_every == 0 or step == args.steps:
-        val = validate(None if args.ps_only else m.tts, m.asr, val_seqs, fe)
+        val = validate(None if args.ps_only else m.tts, m.asr, val_seqs, fe, rooms=ROOMS["val"])
         rec["val"] = {k: round(v, 4) for k, v in val.items()}
-        score = val["ps_wav_5dB"] if args.ps_only else (val["tts_wav_clean"] + val["tts_wav_5dB"] + val["tts_wav_0dB"]) / 3
+        rows = [val[k] for k in ("tts_wav_clean", "tts_wav_5dB", "tts_wav_0dB", "tts_wav_room") if k in val]
+        score = val["ps_wav_5dB"] if args.ps_only else sum(rows) / len(rows)
         # Only phase-2 checkpoints compete for best (earlier ones lean on the PS anchor).
         if (phase == 2 or args.ps_only) and score < best:
             best = score
@@ -434,6 +466,13 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(args.seed + place.rank)
     corpus = build_corpus()
+    if args.random_frac > 0:
+        from .finetune_asr import random_payloads
+
+        corpus["train"] = corpus["train"] + random_payloads(int(round(args.random_frac * len(corpus["train"]))), args.seed)
+    if args.p_room > 0:
+        ROOMS["train"] = ch.shoebox_bank(args.rooms, args.seed, progress=not args.quiet)
+        ROOMS["val"] = ch.shoebox_bank(16, args.seed + 500)
     vrng = np.random.default_rng(99)
     val_seqs = [framed(p, vrng) for p in corpus["val"][: args.val_size]]
 

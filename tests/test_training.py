@@ -171,3 +171,23 @@ def test_room_channel_uses_its_bank(tmp_path):
     assert main(args) == 0
     val = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()][-1]["val"]
     assert "room" in val
+
+
+def test_warm_started_room_cotraining_smoke(tmp_path):
+    """--init takes both networks from a checkpoint; --p-room sends the waveform
+    path through image-source rooms and adds the room validation row."""
+    from pathlib import Path
+
+    from exporter.train import main
+
+    shipped = Path(__file__).resolve().parents[1] / "models" / "artoo.pt"
+    rc = main(["--init", str(shipped), "--steps", "2", "--batch-size", "4", "--out", str(tmp_path), "--val-every", "2",
+               "--val-size", "2", "--quiet", "--workers", "0", "--phase0", "0", "--phase1", "0", "--warmup", "1",
+               "--calibrate-steps", "0", "--p-room", "1.0", "--rooms", "2", "--random-frac", "0.1"])
+    assert rc == 0
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["phase"] for r in rows] == [2, 2]
+    assert "tts_wav_room" in rows[-1]["val"]
+    # Warm: the shipped receiver reads the shipped transmitter from the first step.
+    assert rows[-1]["val"]["tts_wav_clean"] < 0.2
+    assert main(["--init", str(tmp_path / "missing.pt"), "--out", str(tmp_path)]) == 2
