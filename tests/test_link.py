@@ -27,7 +27,11 @@ def ps() -> PSBundle:
 
 
 def tx_for(ps, tmp_path, **kw) -> Transmitter:
-    return Transmitter(bundle=ps, seq_store=SeqStore(tmp_path / "state"), **kw)
+    # a fixed first seq: with a random one the audio changed from run to run,
+    # and for some seqs (40965 of 24 tried) the stand-in bundle reports an
+    # extra invalid detection between two frames (on the code of 583d172 too),
+    # failing an exact list of messages about one run in 24
+    return Transmitter(bundle=ps, seq_store=SeqStore(tmp_path / "state", start=0), **kw)
 
 
 def stream(*parts: np.ndarray, gap: float = 0.6) -> np.ndarray:
