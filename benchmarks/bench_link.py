@@ -257,6 +257,8 @@ def score(robots: list[Robot], air: Air, sim_s: float) -> dict:
         latency_p95_s=float(np.percentile(lat, 95)) if lat.size else None,
         tries_histogram={int(k): int(v) for k, v in sorted(tries.items())},
         failed=sum(o.state == "failed" for o in outs),
+        # tries the given-up messages made: fewer than 4 means the retry span, not the retry count, ended them
+        failed_tries={int(k): int(v) for k, v in sorted(Counter(o.tries for o in outs if o.state == "failed").items())},
         transmissions=ntx, collisions=coll, collision_rate=coll / max(1, ntx),
         collision_pairs=coll_kinds, link_stats=dict(link_stats),
         unacknowledged=dict(sorted(missed.items())),

@@ -77,6 +77,7 @@ import numpy as np
 from . import expect, framing, profiles
 from .config import AUDIO, FRAME
 from .preamble import ChirpSensor, message_offset
+from .receiver import decided_within_s
 
 log = logging.getLogger(__name__)
 
@@ -184,6 +185,7 @@ class Outgoing:
     first_on_air_s: float | None = None
     done_s: float | None = None
     ack_deadline_s: float | None = None
+    on_air_until_s: float | None = None   # end of the latest try (its ACK is answered after it)
     repeated_audio: np.ndarray | None = field(default=None, repr=False)   # LinkTiming.last_try_copies
     done: threading.Event = field(default_factory=threading.Event, repr=False)
 
@@ -310,6 +312,12 @@ class LinkCore:
         # receiver decode after the end of a frame: quiet detection + decode
         decode_s = 0.5
         self.ack_timeout_s = decode_s + timing.sifs_s + self.ack_air_s + decode_s + timing.ack_margin_s
+        # an ACK at the robust profile: its copies follow the first within this
+        robust = profiles.get("robust")
+        self._robust_ack_s = robust.copies * frame_air_s(ack_tokens, robust)
+        # longest hold of an ACK wait for a frame that began in it: a robust
+        # ACK's last copy, read in its final window (Receiver: W + latency)
+        self._answer_hold_s = self._robust_ack_s + decided_within_s()
         # the longest frame anyone may be sending, whatever their profile
         self._max_frame_s = max(frame_air_s(p.max_segment_tokens, p)
                                 for p in profiles.PROFILES.values()) - FRAME.lead_s
@@ -493,6 +501,7 @@ class LinkCore:
             audio = self._repeated_audio(out)
         tr = Transmission(audio, "data", now, outgoing=out)
         end = tr.end_s
+        out.on_air_until_s = end
         if out.reliable:
             out.ack_deadline_s = end + self.ack_timeout_s
             if out.tries == 1 and self.match_acks and hasattr(self.rx, "expect"):
@@ -546,12 +555,30 @@ class LinkCore:
             return
         if not head.reliable:
             self._finish(head, "sent", now)
+        elif self._answer_undecided(head, now):
+            return     # a frame that began in the wait is still being read: it may be the ACK
         elif head.tries > self.retries or self._past_retry_span(head, now):
             self._give_up(head, now)
         else:
             head.state = "queued"
             head.ack_deadline_s = None
             self._draw_backoff(head.tries)
+
+    def _answer_undecided(self, out: Outgoing, now: float) -> bool:
+        """Did someone start a frame after ``out``'s try ended and before its
+        ACK wait ran out (or within a robust ACK's copies of that), and is it
+        still being decoded? It may be the ACK: a receiver reads a hard frame
+        only in its final window, ~5 s after the chirp, and answers a copy of
+        a message it already has at the robust profile, ~4 s long. Retrying
+        over it lost the ACK (bench_link seed 0: 3 of 4 given-up messages
+        had been delivered, their ACK heard 0.4-3 s after the give-up).
+        Holds at most ``_answer_hold_s`` past the deadline."""
+        assert out.ack_deadline_s is not None
+        if out.on_air_until_s is None or now >= out.ack_deadline_s + self._answer_hold_s:
+            return False
+        lo, hi = out.on_air_until_s - 0.3, out.ack_deadline_s + self._robust_ack_s
+        starts = [c for c in self.rx.pending_chirps if not self._own(c)] + self._sensed
+        return any(lo < c <= hi for c in starts)
 
     def _past_retry_span(self, out: Outgoing, now: float) -> bool:
         """Would a try starting now fall outside LinkTiming.retry_span_s of the first?"""

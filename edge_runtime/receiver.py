@@ -26,9 +26,11 @@ Streaming design (all lengths at 16 kHz):
   80 ms after the last loud hop, as the training windows are; and (b) when the
   energy estimate is unreliable (low SNR), every ``early_step_s`` (0.5 s) of
   new audio. The first decode whose tokens pass parse_segment (CRC) ends the
-  detection. Otherwise it is finalised on the full window once that has
-  arrived and the detector's latency has passed (so a later chirp inside the
-  window has cut it), or at the next flush()/skip(); a final failure with at
+  detection. Once the full window has arrived it is read with the full FEC
+  schedule, and combined with earlier failed copies if no earlier detection
+  is still pending (``_window_now``). Otherwise it is finalised once the
+  detector's latency has passed too (so a later chirp inside the window has
+  cut it), or at the next flush()/skip(); a final failure with at
   least ``min_invalid_tokens`` emitted tokens is reported as ``valid=False``.
 * Valid segments go to a :class:`framing.Reassembler` (which also suppresses
   duplicates within ``dedupe_s`` of stream time); a complete message is
@@ -65,6 +67,22 @@ def max_window_samples(frame: FrameConfig = FRAME) -> int:
     """Longest ASR window after a first token (receiver samples)."""
     model = frame.max_tts_frames * HOP
     return int(math.ceil(model * (1.0 + frame.max_drift))) + int(round(frame.tail_s * SR))
+
+
+def report_latency_samples(frame: FrameConfig = FRAME) -> int:
+    """Chirp start -> its detection reported, at most: one scanner block, its
+    peak-picking spacing, and the chirp with its guard (twice: the window
+    must end after any chirp inside it could be reported)."""
+    chirp_guard = len(chirp(frame)) + int(round(frame.guard_s * SR))
+    return DEFAULT_BLOCK + int(round(MIN_SPACING_S * SR)) + 2 * chirp_guard
+
+
+def decided_within_s(frame: FrameConfig = FRAME) -> float:
+    """The latest a detection is decided after its chirp starts: its full
+    window has arrived (first token + max_window_samples) and the reporting
+    latency passed. A peer's answer may start this late."""
+    first_token = len(chirp(frame)) + int(round(frame.guard_s * SR))
+    return (first_token + max_window_samples(frame) + report_latency_samples(frame)) / SR
 
 
 @dataclass
@@ -140,6 +158,8 @@ class _Pending:
     longest: _Attempt | None = None
     attempts: list = field(default_factory=list)   # every window decoded (<= EARLY_ATTEMPTS)
     full_runs: int = 0         # windows given the full schedule so far (<= FINAL_WINDOWS in all)
+    window_read: bool = False  # the whole window read before the final (Receiver._window_now)
+    combined: bool = False     # copies combined already (Receiver._window_now)
     # (word, level, erasures) -> decode_word result: windows of one detection
     # often read the same tokens, and a word is never worth decoding twice
     memo: dict = field(default_factory=dict)
@@ -313,8 +333,7 @@ class Receiver:
         # ASR input cap (after undoing drift): the model window plus the tail
         self.max_model_samples = self.frame.max_tts_frames * HOP + int(round(self.frame.tail_s * SR))
         chirp_guard = len(chirp(self.frame)) + int(round(self.frame.guard_s * SR))
-        # chirp start -> detection reported: at most one scanner block + spacing + chirp.
-        self.latency = DEFAULT_BLOCK + int(round(MIN_SPACING_S * SR)) + 2 * chirp_guard
+        self.latency = report_latency_samples(self.frame)
         self.capacity = self.window + self.latency + self.noise_len + chirp_guard + SR
         self.reassembler = framing.Reassembler(dedupe_s=dedupe_s, retry_s=retry_s)
         self.stats = dict(detections=0, decodes=0, segments=0, valid=0, invalid=0,
@@ -371,8 +390,12 @@ class Receiver:
 
     @property
     def pending_chirps(self) -> list[float]:
-        """Chirp starts (stream seconds) of the detections still being decoded."""
-        return [p.chirp_start / SR for p in self._pending]
+        """Chirp starts (stream seconds) of the detections still being decoded.
+        Not one whose whole window, full schedule and combined reads have all
+        failed already (``_window_now``): only a greedy read of its window cut
+        by a later chirp is left, so a link may answer before its final (an
+        owed ACK waits while a later frame is undecided)."""
+        return [p.chirp_start / SR for p in self._pending if not (p.window_read and p.combined)]
 
     @property
     def buffered_samples(self) -> int:
@@ -556,14 +579,25 @@ class Receiver:
                 att = self._attempt(p, n_av)
                 if att.segment is not None:
                     return True, self._accept(p, att)
-            att = self._final(p)
-            if att is None:
+            # (read already if the whole window arrived before: the budget holds)
+            att = None if p.window_read else self._final(p)
+            if att is None and not p.combined:
                 att = self._combine(p)
             if att is not None:
                 return True, self._accept(p, att)
             self._remember_failed(p)
             return True, self._reject(p)
         if n_av < self.min_len:
+            return False, []
+        if self._end >= p.limit and not p.window_read and p.limit - p.token_start == self.window:
+            # the whole window is here: read it with the full schedule now
+            # rather than after the scanner's latency (~1.8 s more). Not a
+            # window a later chirp has cut: its final comes within that
+            # latency of the cut anyway, and reads the windows fitted to it
+            p.window_read = True
+            att = self._window_now(p, n_av)
+            if att is not None and att.segment is not None:
+                return True, self._accept(p, att)
             return False, []
         reliable, end = self._energy_end(p, avail)
         if end is not None:
@@ -604,6 +638,32 @@ class Receiver:
             self.stats["recovered"] += 1
             log.debug("detection at %.2f s decoded early by the full FEC schedule", p.chirp_start / SR)
             return full
+        return att
+
+    def _window_now(self, p: _Pending, n: int) -> _Attempt | None:
+        """The final reads of a detection (its whole window, ``n`` samples
+        from its first token, then ``_final``'s full schedule), as soon as the
+        window has arrived rather than a scanner latency later (~1.8 s). At
+        mixed noise -7.5 dB most frames that decode at all decode only there:
+        the ASR reads the noise after the tokens as more tokens, so no early
+        window closes, and the length-constrained paths of the full schedule
+        read them. Waiting the latency as well put them ~5.1 s after the
+        chirp, and a link's ACK past its sender's wait (docs/link.md). Then,
+        if no earlier detection is still pending (the pool of failed copies
+        is complete: a link's retry, not a robust profile's second copy),
+        the combined reads of ``_combine``. The same reads as at the final,
+        read once (the final does not repeat them: the false-accept budget
+        counts them once). A chirp found later inside the window cuts it
+        too late for these reads; its final then only tries the cut window
+        greedily (and combines, if that was not done here)."""
+        if self._key(n) not in p.tried:
+            att = self._attempt(p, n)
+            if att.segment is not None:
+                return att
+        att = self._final(p)
+        if att is None and not any(q.chirp_start < p.chirp_start for q in self._pending):
+            p.combined = True
+            att = self._combine(p)
         return att
 
     @staticmethod

@@ -286,3 +286,29 @@ def test_a_combined_read_of_a_superseded_message_is_dropped():
     assert not rx._superseded(SimpleNamespace(sender=2, seq=0), old, p)
     assert not rx._superseded(SimpleNamespace(sender=3, seq=14), old, p)
     assert not rx._superseded(SimpleNamespace(sender=2, seq=14), int(615.0 * bl.SR), p)
+
+
+def test_ack_that_began_in_the_wait_is_awaited(bundle):
+    """Robot 2 reads the frame late (as a receiver does in a detection's final
+    window) and its ACK starts just before robot 1's wait runs out: robot 1,
+    on its last try, waits for that frame to be decoded instead of giving up
+    over it."""
+    rs = robots(bundle, [(2, vocab.encode("<GOTO> bay 3"))])
+    rs[0].core.retries = 0                    # one try: giving up is the only alternative
+    rx2, late = rs[1].core.rx, []
+    feed = rx2.feed
+
+    def delayed(chunk):                       # deliver data messages 2.3 s late
+        late.extend((rx2.time_s + 2.3, m) for m in feed(chunk))
+        due = [m for t, m in late if t <= rx2.time_s]
+        late[:] = [(t, m) for t, m in late if t > rx2.time_s]
+        return due
+    rx2.feed = delayed
+    air = bl.Air(30.0, 0.0, 0)
+    bl.simulate(rs, air, 25.0, progress=False)
+    out = rs[0].sent[0]
+    ack = next(o for o in air.on_air if o.kind == "ack")
+    # the ACK began inside the wait and ended after it ...
+    assert ack.start / bl.SR < out.ack_deadline_s < (ack.start + len(ack.audio)) / bl.SR
+    # ... and was waited for
+    assert out.state == "acknowledged" and out.tries == 1
