@@ -567,8 +567,9 @@ class LinkCore:
     def _answer_undecided(self, out: Outgoing, now: float) -> bool:
         """Did someone start a frame after ``out``'s try ended and before its
         ACK wait ran out (or within a robust ACK's copies of that), and is it
-        still being decoded? It may be the ACK: a receiver reads a hard frame
-        only in its final window, ~5 s after the chirp, and answers a copy of
+        still being decoded? It may be the ACK: a receiver decides a hard
+        frame only once its whole window is in (~3.3 s after the chirp, up to
+        ``decided_within_s()`` if a later chirp cut it), and answers a copy of
         a message it already has at the robust profile, ~4 s long. Retrying
         over it lost the ACK (bench_link seed 0: 3 of 4 given-up messages
         had been delivered, their ACK heard 0.4-3 s after the give-up).
