@@ -28,7 +28,7 @@ Streaming design (all lengths at 16 kHz):
   new audio. The first decode whose tokens pass parse_segment (CRC) ends the
   detection. Once the full window has arrived it is read with the full FEC
   schedule, and combined with earlier failed copies if no earlier detection
-  is still pending (``_window_now``). Otherwise it is finalised once the
+  is still pending (``_last_reads``). Otherwise it is finalised once the
   detector's latency has passed too (so a later chirp inside the window has
   cut it), or at the next flush()/skip(); a final failure with at
   least ``min_invalid_tokens`` emitted tokens is reported as ``valid=False``.
@@ -69,20 +69,23 @@ def max_window_samples(frame: FrameConfig = FRAME) -> int:
     return int(math.ceil(model * (1.0 + frame.max_drift))) + int(round(frame.tail_s * SR))
 
 
+def _chirp_guard_samples(frame: FrameConfig = FRAME) -> int:
+    """Chirp start -> first token."""
+    return len(chirp(frame)) + int(round(frame.guard_s * SR))
+
+
 def report_latency_samples(frame: FrameConfig = FRAME) -> int:
     """Chirp start -> its detection reported, at most: one scanner block, its
     peak-picking spacing, and the chirp with its guard (twice: the window
     must end after any chirp inside it could be reported)."""
-    chirp_guard = len(chirp(frame)) + int(round(frame.guard_s * SR))
-    return DEFAULT_BLOCK + int(round(MIN_SPACING_S * SR)) + 2 * chirp_guard
+    return DEFAULT_BLOCK + int(round(MIN_SPACING_S * SR)) + 2 * _chirp_guard_samples(frame)
 
 
 def decided_within_s(frame: FrameConfig = FRAME) -> float:
     """The latest a detection is decided after its chirp starts: its full
     window has arrived (first token + max_window_samples) and the reporting
     latency passed. A peer's answer may start this late."""
-    first_token = len(chirp(frame)) + int(round(frame.guard_s * SR))
-    return (first_token + max_window_samples(frame) + report_latency_samples(frame)) / SR
+    return (_chirp_guard_samples(frame) + max_window_samples(frame) + report_latency_samples(frame)) / SR
 
 
 @dataclass
@@ -158,8 +161,8 @@ class _Pending:
     longest: _Attempt | None = None
     attempts: list = field(default_factory=list)   # every window decoded (<= EARLY_ATTEMPTS)
     full_runs: int = 0         # windows given the full schedule so far (<= FINAL_WINDOWS in all)
-    window_read: bool = False  # the whole window read before the final (Receiver._window_now)
-    combined: bool = False     # copies combined already (Receiver._window_now)
+    final_read: bool = False   # _final's schedule has run (Receiver._last_reads: once)
+    combined: bool = False     # the combined reads have run (once)
     # (word, level, erasures) -> decode_word result: windows of one detection
     # often read the same tokens, and a word is never worth decoding twice
     memo: dict = field(default_factory=dict)
@@ -332,9 +335,8 @@ class Receiver:
         self.levels = tuple(sorted(dict.fromkeys(lv), key=lambda x: x != framing.DEFAULT_LEVEL))
         # ASR input cap (after undoing drift): the model window plus the tail
         self.max_model_samples = self.frame.max_tts_frames * HOP + int(round(self.frame.tail_s * SR))
-        chirp_guard = len(chirp(self.frame)) + int(round(self.frame.guard_s * SR))
         self.latency = report_latency_samples(self.frame)
-        self.capacity = self.window + self.latency + self.noise_len + chirp_guard + SR
+        self.capacity = self.window + self.latency + self.noise_len + _chirp_guard_samples(self.frame) + SR
         self.reassembler = framing.Reassembler(dedupe_s=dedupe_s, retry_s=retry_s)
         self.stats = dict(detections=0, decodes=0, segments=0, valid=0, invalid=0,
                           recovered=0, corrected=0, not_for_us=0, refused=0, duplicates=0,
@@ -392,10 +394,10 @@ class Receiver:
     def pending_chirps(self) -> list[float]:
         """Chirp starts (stream seconds) of the detections still being decoded.
         Not one whose whole window, full schedule and combined reads have all
-        failed already (``_window_now``): only a greedy read of its window cut
+        failed already (``_last_reads``): only a greedy read of its window cut
         by a later chirp is left, so a link may answer before its final (an
         owed ACK waits while a later frame is undecided)."""
-        return [p.chirp_start / SR for p in self._pending if not (p.window_read and p.combined)]
+        return [p.chirp_start / SR for p in self._pending if not (p.final_read and p.combined)]
 
     @property
     def buffered_samples(self) -> int:
@@ -575,27 +577,21 @@ class Receiver:
         # Finalise only once the scanner has had time to report a chirp inside
         # the window (which would have cut p.limit).
         if final or self._end >= p.limit + self.latency:
-            if n_av > 0 and self._key(n_av) not in p.tried:
-                att = self._attempt(p, n_av)
-                if att.segment is not None:
-                    return True, self._accept(p, att)
-            # (read already if the whole window arrived before: the budget holds)
-            att = None if p.window_read else self._final(p)
-            if att is None and not p.combined:
-                att = self._combine(p)
+            att = self._last_reads(p, n_av, combine=True)
             if att is not None:
                 return True, self._accept(p, att)
             self._remember_failed(p)
             return True, self._reject(p)
         if n_av < self.min_len:
             return False, []
-        if self._end >= p.limit and not p.window_read and p.limit - p.token_start == self.window:
+        if self._end >= p.limit and not p.final_read and p.limit - p.token_start == self.window:
             # the whole window is here: read it with the full schedule now
             # rather than after the scanner's latency (~1.8 s more). Not a
             # window a later chirp has cut: its final comes within that
-            # latency of the cut anyway, and reads the windows fitted to it
-            p.window_read = True
-            att = self._window_now(p, n_av)
+            # latency of the cut anyway, and reads the windows fitted to it.
+            # Combining waits for an earlier copy still pending (a robust
+            # profile's): the pool is complete only once it is decided
+            att = self._last_reads(p, n_av, combine=not any(q.chirp_start < p.chirp_start for q in self._pending))
             if att is not None and att.segment is not None:
                 return True, self._accept(p, att)
             return False, []
@@ -640,28 +636,29 @@ class Receiver:
             return full
         return att
 
-    def _window_now(self, p: _Pending, n: int) -> _Attempt | None:
-        """The final reads of a detection (its whole window, ``n`` samples
-        from its first token, then ``_final``'s full schedule), as soon as the
-        window has arrived rather than a scanner latency later (~1.8 s). At
-        mixed noise -7.5 dB most frames that decode at all decode only there:
-        the ASR reads the noise after the tokens as more tokens, so no early
-        window closes, and the length-constrained paths of the full schedule
-        read them. Waiting the latency as well put them ~5.1 s after the
-        chirp, and a link's ACK past its sender's wait (docs/link.md). Then,
-        if no earlier detection is still pending (the pool of failed copies
-        is complete: a link's retry, not a robust profile's second copy),
-        the combined reads of ``_combine``. The same reads as at the final,
-        read once (the final does not repeat them: the false-accept budget
-        counts them once). A chirp found later inside the window cuts it
-        too late for these reads; its final then only tries the cut window
-        greedily (and combines, if that was not done here)."""
-        if self._key(n) not in p.tried:
+    def _last_reads(self, p: _Pending, n: int, combine: bool) -> _Attempt | None:
+        """The reads a detection gets once its whole window is in: that window
+        (``n`` samples from its first token) greedy, ``_final``'s full
+        schedule, and with ``combine`` the combined reads of ``_combine``,
+        each at most once, so that the false-accept budget counts them once.
+        Run as soon as an uncut window has arrived, not a scanner latency
+        later (~1.8 s): at mixed noise -7.5 dB most frames that decode at all
+        decode only here (the ASR reads the noise after the tokens as more
+        tokens, so no early window closes; the full schedule's
+        length-constrained paths read them), and waiting put them ~5.1 s
+        after the chirp, a link's ACK past its sender's wait (docs/link.md).
+        A chirp found later inside the window cuts it too late for these
+        reads; the final then only tries the cut window greedily (and
+        combines, if that was not done yet)."""
+        if n > 0 and self._key(n) not in p.tried:
             att = self._attempt(p, n)
             if att.segment is not None:
                 return att
-        att = self._final(p)
-        if att is None and not any(q.chirp_start < p.chirp_start for q in self._pending):
+        att = None
+        if not p.final_read:
+            p.final_read = True
+            att = self._final(p)
+        if att is None and combine and not p.combined:
             p.combined = True
             att = self._combine(p)
         return att
