@@ -398,6 +398,7 @@ class LinkCore:
         if (self.acks and idle >= self.t.sifs_s + self.acks[0].delay_s
                 and not self._undecided_after(self.acks[0].after_s)):
             job = self.acks.popleft()
+            log.debug("ACK to %d for seq %d", job.to, job.seq)
             return self._start(Transmission(self._ack_wav(job), "ack", now, ack_job=job))
         head = self._head()
         if head is None or head.state == "ack_wait":
@@ -430,6 +431,7 @@ class LinkCore:
         """The caller stopped ``tr`` in its lead silence (nothing was heard of
         it): it goes again in its slot once the air frees."""
         self.stats["aborted"] += 1
+        log.debug("%s yielded in its lead silence", tr.kind)
         self._talk_from = self._talk_until = -1.0
         self._own_chirp_s = self._prev_own_chirp_s      # it never sounded
         if tr.kind == "ack":
@@ -625,9 +627,12 @@ class LinkCore:
                     self._on_ack(m.sender, m.ack, now)
                 continue
             to_us = m.dest == self.my_id
+            if not m.valid:
+                log.debug("from %s seq %s not delivered: %s", m.sender, m.seq, m.reason)
             if m.valid:
                 delivered.append(m)
                 self.stats["delivered"] += 1
+                log.debug("delivered from %d seq %d: %s", m.sender, m.seq, m.text)
             if to_us and self.ack_enabled and (m.valid or m.reason in ("duplicate", "replay")):
                 auth = self.tx.key is not None   # with a key only verified messages get here
                 job = next((j for j in self.acks if j.to == m.sender and j.seq == m.seq), None)

@@ -13,7 +13,7 @@ import pytest
 # and before anything imports edge_runtime.
 os.environ.setdefault("ARTOO_STATE_DIR", tempfile.mkdtemp(prefix="artoo-test-state-"))
 
-from helpers import PSBundle, loopback_status  # noqa: E402
+from helpers import PSBundle, air_lock, loopback_status  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -23,6 +23,16 @@ def ps_bundle() -> PSBundle:
 
 
 # ---------------------------------------------------------------------------- live audio
+@pytest.fixture(autouse=True)
+def _alone_on_the_air(request):
+    """A live test has the loopback's air to itself (helpers.air_lock)."""
+    if request.node.get_closest_marker("live") is None:
+        yield
+        return
+    with air_lock():
+        yield
+
+
 @pytest.fixture
 def loopback():
     """Call it to skip the test unless the headless PulseAudio loopback

@@ -12,6 +12,9 @@ decoding, drift handling, reassembly, dedupe and bounded state.
 """
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import os
 import shutil
 import subprocess
 import time
@@ -102,6 +105,30 @@ def loopback_status() -> str | None:
     if "loop_sink" not in names or "loop_monitor" not in names:
         return f"ALSA PCMs loop_sink/loop_monitor not listed by PortAudio: {names}"
     return None
+
+
+@contextlib.contextmanager
+def air_lock(timeout_s: float = 1200.0):
+    """Hold the loopback's air alone: every live test plays into the one null
+    sink, so two test runs on a machine (a developer's beside CI) would hear
+    each other's robots, and a robot 2 of one run acknowledges a robot 3 of
+    the other. An flock in the loopback's run dir, released on exit."""
+    run_dir = os.environ.get("ARTOO_LOOPBACK_DIR", "/tmp/artoo-audio-loopback")
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "air.lock"), "w") as f:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"the loopback air is still in use after {timeout_s:g} s") from None
+                time.sleep(0.5)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def wait_for(pred, timeout: float = 10.0) -> bool:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -27,19 +28,22 @@ PER_PAIR = int(os.environ.get("ARTOO_LINK_PER_PAIR", "10"))
 ROBOTS = (1, 2, 3)
 
 ROBOT = r"""
-import json, sys, threading, time
+import json, logging, sys, threading, time
 from pathlib import Path
 from edge_runtime.link import DeliveryError, Link
 from edge_runtime.seqstate import SeqStore
 
 me, per_pair, out_dir = int(sys.argv[1]), int(sys.argv[2]), Path(sys.argv[3])
+# what each robot sent, heard and acknowledged, for the test's failure messages
+logging.basicConfig(filename=str(out_dir / f"robot-{me}.log"), level=logging.DEBUG,
+                    format="%(created).2f %(name)s %(message)s")
 others = [r for r in (1, 2, 3) if r != me]
 got, sent = [], []
 link = Link(id=me, mic="monitor", speaker="sink", seq_store=SeqStore(persist=False, start=16 * me))
 
 def listen():
     for m in link.messages():
-        got.append(dict(sender=m.sender, seq=m.seq, text=m.text, t=time.time()))
+        got.append(dict(sender=m.sender, seq=m.seq, text=m.text, t=time.time(), start_s=m.start_s))
 threading.Thread(target=listen, daemon=True).start()
 (out_dir / f"ready-{me}").touch()
 while not all((out_dir / f"ready-{r}").exists() for r in (1, 2, 3)):
@@ -70,6 +74,21 @@ rms = float(sys.argv[2])
 x = x / (np.sqrt(np.mean(x ** 2)) + 1e-12) * rms
 play(np.tile(x, 40), find_device("sink", "output"), 16000)
 """
+
+
+def _story(out_dir: Path, sender: int, dest: int, seq: int) -> str:
+    """What ``sender`` and ``dest`` logged about each other under ``seq`` mod 16
+    (the seq as on the air), in time order: sends, ACKs, decodes, deliveries."""
+    lines = []
+    for me, peer in ((sender, dest), (dest, sender)):
+        f = out_dir / f"robot-{me}.log"
+        if not f.exists():
+            continue
+        for ln in f.read_text().splitlines():
+            names_peer = re.search(rf"\b(from|to|by) {peer}\b", ln)
+            if names_peer and any(int(x) % 16 == seq % 16 for x in re.findall(r"seq (\d+)", ln)):
+                lines.append((ln.split(" ", 1)[0], f"robot {me}: {ln}"))
+    return "\n".join(ln for _, ln in sorted(lines)[-80:])
 
 
 def test_three_robots_reliable_on_shared_air(tmp_path, loopback):
@@ -109,7 +128,8 @@ def test_three_robots_reliable_on_shared_air(tmp_path, loopback):
         unknown = [t for t in texts if t not in {s["text"] for _, s in sent}]
         assert not unknown, f"robot {r} delivered what nobody sent: {unknown}"
     for r, s in acked:
-        assert s["text"] in [g["text"] for g in res[s["to"]]["got"]], f"acknowledged, not delivered: {s}"
+        assert s["text"] in [g["text"] for g in res[s["to"]]["got"]], (
+            f"acknowledged, not delivered: {s}\n" + _story(tmp_path, r, s["to"], s["seq"]))
     lat = [s["latency_s"] for _, s in acked]
     tries = Counter(s["tries"] for _, s in acked)
     print(f"\n{len(acked)}/{len(sent)} acknowledged in {time.time() - t0:.0f} s; latency p50 "
