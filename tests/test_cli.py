@@ -214,9 +214,10 @@ def test_tx_stdin_lines(ps, tmp_path, capsys, monkeypatch):
 
 
 def test_rx_show_invalid_and_exec(ps, tmp_path, capsys):
+    from edge_runtime.seqstate import SeqStore
     from edge_runtime.transmitter import Transmitter
 
-    tx = Transmitter(bundle=ps)
+    tx = Transmitter(bundle=ps, seq_store=SeqStore(persist=False, start=0))   # the same audio every run
     good = tx.synthesize("<STOP> now")
     bad = tx.synthesize("wrong crc here").copy()
     a = preamble.message_offset() + 5 * 960
@@ -299,9 +300,10 @@ class FakeStream:
 
 
 def test_live_device_loss_and_reconnect(ps, monkeypatch):
+    from edge_runtime.seqstate import SeqStore
     from edge_runtime.transmitter import Transmitter
 
-    tx = Transmitter(bundle=ps)
+    tx = Transmitter(bundle=ps, seq_store=SeqStore(persist=False, start=0))   # the same audio every run
     m1 = np.concatenate([silence(0.3), tx.synthesize("first"), silence(2.5)])
     m2 = np.concatenate([silence(0.3), tx.synthesize("<ACK> second"), silence(2.5)])
     monkeypatch.setattr(audio_io.Microphone, "BACKOFF_MIN_S", 0.1)

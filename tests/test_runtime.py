@@ -26,7 +26,11 @@ def bundle() -> PSBundle:
 
 @pytest.fixture(scope="module")
 def tx(bundle) -> Transmitter:
-    return Transmitter(bundle=bundle)
+    # Fixed sequence numbers, so each test's audio is the same on every run:
+    # with the shared state file's random first seq, the PS stand-in's audio
+    # for a few seq values holds one more (invalid) detection, and a test
+    # that counts detections failed about one run in five.
+    return Transmitter(bundle=bundle, seq_store=SeqStore(persist=False, start=0))
 
 
 def valid(msgs):
