@@ -314,6 +314,20 @@ def shoebox_bank(n: int, seed: int, rt60: tuple[float, float] = (0.2, 1.5),
     return out
 
 
+@dataclass(frozen=True)
+class RoomBanks:
+    """Image-source responses for training and, drawn from another seed, for
+    validation: validation hears rooms that training never did."""
+
+    train: list[np.ndarray]
+    val: list[np.ndarray]
+
+
+def room_banks(n_train: int, seed: int, n_val: int = 16, progress: bool = False) -> RoomBanks:
+    """The banks of ``--p-room`` (artoo-train and artoo-finetune-asr alike)."""
+    return RoomBanks(shoebox_bank(n_train, seed, progress=progress), shoebox_bank(n_val, seed + 500))
+
+
 def sample_room_channel(rng: np.random.Generator, bank: list[np.ndarray]) -> ChannelParams:
     """Where robots live: a robot's small speaker (70%), an image-source room
     from ``bank`` (90%), a microphone's EQ, drift, and textures or coloured

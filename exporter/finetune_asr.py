@@ -306,13 +306,12 @@ def training_cache(a: argparse.Namespace, tts: TTS, corpus: dict,
 
 
 def room_banks(a: argparse.Namespace) -> tuple[list[np.ndarray] | None, list[np.ndarray] | None]:
-    """(training, validation) image-source responses with --p-room, drawn from
-    different seeds so validation hears rooms training never did; (None, None) without."""
-    rooms = val_rooms = None
-    if a.p_room > 0:
-        rooms = ch.shoebox_bank(a.rooms, a.seed, progress=not a.quiet)
-        val_rooms = ch.shoebox_bank(16, a.seed + 500)
-    return rooms, val_rooms
+    """(training, validation) image-source responses with --p-room
+    (channel.room_banks); (None, None) without."""
+    if a.p_room <= 0:
+        return None, None
+    banks = ch.room_banks(a.rooms, a.seed, progress=not a.quiet)
+    return banks.train, banks.val
 
 
 def build_validation(a: argparse.Namespace, tts: TTS, corpus: dict, fpts: list[int],

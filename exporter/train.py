@@ -36,6 +36,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Sequence
 
 # Passive OpenMP waits: on a shared 2-core machine, spinning threads thrash
 # (measured here: 5-10x slower steps under load). Must precede importing torch.
@@ -58,8 +59,7 @@ from .models import ASR, TTS, ASRConfig, TTSConfig, count_params
 
 log = logging.getLogger("artoo.train")
 FPT = AUDIO.frames_per_token
-# --p-room's image-source responses, drawn once per process (main): training and validation banks.
-ROOMS: dict[str, list[np.ndarray]] = {"train": [], "val": []}
+NO_ROOMS = ch.RoomBanks([], [])   # without --p-room
 
 
 # ----------------------------------------------------------------------------- schedule
@@ -275,7 +275,7 @@ def checkpoint_meta(args: argparse.Namespace, m: Models) -> dict:
 # ----------------------------------------------------------------------------- one step
 def wav_losses(args: argparse.Namespace, m: Models, mel: torch.Tensor, mel_a: torch.Tensor, mel_len: torch.Tensor,
                tokens: torch.Tensor, tok_len: torch.Tensor, phase: int, fe: TorchFrontEnd, rng: np.random.Generator,
-               gen: torch.Generator, dev: torch.device) -> dict[str, torch.Tensor]:
+               gen: torch.Generator, dev: torch.device, rooms: Sequence[np.ndarray] = ()) -> dict[str, torch.Tensor]:
     """The deployment path: the first --wav-frac TTS mels through Griffin-Lim,
     the numpy waveform channel and front end, into the ASR with a straight-through
     gradient; in phase 2 also the round-trip loss and the regularisers."""
@@ -288,7 +288,7 @@ def wav_losses(args: argparse.Namespace, m: Models, mel: torch.Tensor, mel_a: to
     for i in range(nw):
         n = int(mel_len[i])
         wav = ch.peak_normalize(gl[i, : (n - 1) * AUDIO.hop].numpy())
-        p = (ch.sample_room_channel(rng, ROOMS["train"]) if args.p_room > 0 and rng.random() < args.p_room
+        p = (ch.sample_room_channel(rng, rooms) if args.p_room > 0 and rng.random() < args.p_room
              else ch.sample_channel(rng, (-8.0, 30.0)))
         rx_mels.append(receive_window(wav, p, rng))
         ste_ok.append(abs(p.drift) < 1e-9)
@@ -313,7 +313,7 @@ def wav_losses(args: argparse.Namespace, m: Models, mel: torch.Tensor, mel_a: to
 
 def tts_losses(args: argparse.Namespace, m: Models, b: dict, tokens: torch.Tensor, tok_len: torch.Tensor, phase: int,
                alpha: float, fe: TorchFrontEnd, rng: np.random.Generator, gen: torch.Generator,
-               dev: torch.device) -> dict[str, torch.Tensor]:
+               dev: torch.device, rooms: Sequence[np.ndarray] = ()) -> dict[str, torch.Tensor]:
     """The TTS half: durations, PS-mel imitation, and from phase 1 CTC on its mel
     (gradient into the TTS scaled by alpha) and on its waveform (:func:`wav_losses`)."""
     losses: dict[str, torch.Tensor] = {}
@@ -338,20 +338,22 @@ def tts_losses(args: argparse.Namespace, m: Models, b: dict, tokens: torch.Tenso
         snr_lo = 30.0 - 35.0 * (alpha if phase == 1 else 1.0)
         m_aug = mel_augment(mel_a.cpu() if dev.type != "cpu" else mel_a, mel_len.cpu(), snr_lo if rng.random() < 0.8 else None, gen, strong=True).to(dev)
         losses["ctc_tts_mel"] = ctc(m.asr_m, m_aug, mel_len, tokens, tok_len)
-        losses.update(wav_losses(args, m, mel, mel_a, mel_len, tokens, tok_len, phase, fe, rng, gen, dev))
+        losses.update(wav_losses(args, m, mel, mel_a, mel_len, tokens, tok_len, phase, fe, rng, gen, dev, rooms))
     return losses
 
 
 def step_losses(args: argparse.Namespace, m: Models, b: dict, phase: int, alpha: float, fe: TorchFrontEnd,
-                rng: np.random.Generator, gen: torch.Generator, dev: torch.device) -> dict[str, torch.Tensor]:
-    """Every loss of one batch, in a fixed order (their sum is the objective)."""
+                rng: np.random.Generator, gen: torch.Generator, dev: torch.device,
+                rooms: Sequence[np.ndarray] = ()) -> dict[str, torch.Tensor]:
+    """Every loss of one batch, in a fixed order (their sum is the objective);
+    ``rooms``: --p-room's training bank."""
     tokens, tok_len = b["tokens"].to(dev), b["tok_len"].to(dev)
     losses: dict[str, torch.Tensor] = {}
     # The receiver always keeps learning PS audio through the waveform channel.
     ps_mel = mel_augment(b["ps_rx"], b["ps_len"], None, gen, strong=False).to(dev)
     losses["ctc_ps"] = (1.0 if phase < 2 else 0.25) * ctc(m.asr_m, ps_mel, b["ps_len"].to(dev), tokens, tok_len)
     if not args.ps_only:
-        losses.update(tts_losses(args, m, b, tokens, tok_len, phase, alpha, fe, rng, gen, dev))
+        losses.update(tts_losses(args, m, b, tokens, tok_len, phase, alpha, fe, rng, gen, dev, rooms))
     return losses
 
 
@@ -372,11 +374,12 @@ def optimise(args: argparse.Namespace, m: Models, losses: dict[str, torch.Tensor
 
 # ----------------------------------------------------------------------------- metrics and checkpoints
 def record_step(args: argparse.Namespace, m: Models, out: Path, metrics_f, rec: dict, step: int, phase: int, best: float,
-                val_seqs: list[list[int]], fe: TorchFrontEnd, meta: dict) -> float:
+                val_seqs: list[list[int]], fe: TorchFrontEnd, meta: dict,
+                val_rooms: Sequence[np.ndarray] = ()) -> float:
     """Main process, after a step: validate when due (best.pt if the score
     improved), append the metrics line, write last.pt when due; the best score."""
     if step % args.val_every == 0 or step == args.steps:
-        val = validate(None if args.ps_only else m.tts, m.asr, val_seqs, fe, rooms=ROOMS["val"])
+        val = validate(None if args.ps_only else m.tts, m.asr, val_seqs, fe, rooms=list(val_rooms))
         rec["val"] = {k: round(v, 4) for k, v in val.items()}
         rows = [val[k] for k in ("tts_wav_clean", "tts_wav_5dB", "tts_wav_0dB", "tts_wav_room") if k in val]
         score = val["ps_wav_5dB"] if args.ps_only else sum(rows) / len(rows)
@@ -416,7 +419,7 @@ def finish(args: argparse.Namespace, out: Path, corpus: dict, meta: dict) -> Non
 
 # ----------------------------------------------------------------------------- main loop
 def train_loop(args: argparse.Namespace, m: Models, place: Placement, corpus: dict, val_seqs: list[list[int]],
-               step: int, best: float, meta: dict) -> None:
+               step: int, best: float, meta: dict, rooms: ch.RoomBanks = NO_ROOMS) -> None:
     """From step to --steps. Data, channel RNG and augmentation generator are
     seeded from (seed, step, rank), so a resumed run draws fresh batches."""
     out: Path = args.out
@@ -437,7 +440,7 @@ def train_loop(args: argparse.Namespace, m: Models, place: Placement, corpus: di
         phase, alpha = phase_of(step, args.steps, args.phase0, args.phase1)
         if args.ps_only:
             phase, alpha = 0, 0.0
-        losses = step_losses(args, m, next(loader), phase, alpha, fe, rng, gen, dev)
+        losses = step_losses(args, m, next(loader), phase, alpha, fe, rng, gen, dev, rooms.train)
         total = optimise(args, m, losses)
         step += 1
         if bar:
@@ -445,7 +448,7 @@ def train_loop(args: argparse.Namespace, m: Models, place: Placement, corpus: di
             bar.set_postfix(ph=phase, loss=f"{float(total):.3f}")
         if place.main_proc:
             rec = {"step": step, "phase": phase, "alpha": round(alpha, 4), "t": round(time.time() - t_start, 1), **{k: round(float(v.detach()), 5) for k, v in losses.items()}}
-            best = record_step(args, m, out, metrics_f, rec, step, phase, best, val_seqs, fe, meta)
+            best = record_step(args, m, out, metrics_f, rec, step, phase, best, val_seqs, fe, meta, rooms.val)
     if bar:
         bar.close()
     if metrics_f is not None:
@@ -470,9 +473,7 @@ def main(argv: list[str] | None = None) -> int:
         from .finetune_asr import random_payloads
 
         corpus["train"] = corpus["train"] + random_payloads(int(round(args.random_frac * len(corpus["train"]))), args.seed)
-    if args.p_room > 0:
-        ROOMS["train"] = ch.shoebox_bank(args.rooms, args.seed, progress=not args.quiet)
-        ROOMS["val"] = ch.shoebox_bank(16, args.seed + 500)
+    rooms = ch.room_banks(args.rooms, args.seed, progress=not args.quiet) if args.p_room > 0 else NO_ROOMS
     vrng = np.random.default_rng(99)
     val_seqs = [framed(p, vrng) for p in corpus["val"][: args.val_size]]
 
@@ -484,7 +485,7 @@ def main(argv: list[str] | None = None) -> int:
     if place.main_proc:
         log.info("TTS %d params, ASR %d params", count_params(m.tts), count_params(m.asr))
     meta = checkpoint_meta(args, m)
-    train_loop(args, m, place, corpus, val_seqs, step, best, meta)
+    train_loop(args, m, place, corpus, val_seqs, step, best, meta, rooms)
     if place.main_proc:
         finish(args, out, corpus, meta)
     if place.world > 1:
