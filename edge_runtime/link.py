@@ -472,12 +472,16 @@ class LinkCore:
         # start early in the slot: the next robot's slot begins slot_s later
         return -1e-6 <= phase < self.t.slot_start_s
 
+    def _others_pending(self) -> list[float]:
+        """Chirp times of the receiver's undecided detections, our own voice left out."""
+        return [c for c in self.rx.pending_chirps if not self._own(c)]
+
     def _undecided_after(self, t_s: float) -> bool:
         """Is a detection of a frame later than ``t_s`` still being decoded
         (at most ``max_frame + nav_s`` after its chirp)?"""
         now = self.now
         return any(c > t_s + 0.3 and now - c < self._max_frame_s + self.t.nav_s
-                   and not self._own(c) for c in self.rx.pending_chirps)
+                   for c in self._others_pending())
 
     def _own(self, t: float) -> bool:
         """Is what the microphone hears at ``t`` our own voice? Not in a
@@ -580,7 +584,7 @@ class LinkCore:
         if out.on_air_until_s is None or now >= out.ack_deadline_s + self._answer_hold_s:
             return False
         lo, hi = out.on_air_until_s - 0.3, out.ack_deadline_s + self._robust_ack_s
-        starts = [c for c in self.rx.pending_chirps if not self._own(c)] + self._sensed
+        starts = self._others_pending() + self._sensed
         return any(lo < c <= hi for c in starts)
 
     def _past_retry_span(self, out: Outgoing, now: float) -> bool:
@@ -667,8 +671,8 @@ class LinkCore:
         pending = not self._own(t0) and any(self.now - c < self._max_frame_s for c in chirps)
         # past that, a detection still undecided keeps our data off the air
         # (its addressee may owe an ACK; see the module doc), for at most nav_s
-        undecided = [c + self._max_frame_s + self.t.nav_s for c in chirps
-                     if c + self._max_frame_s <= self.now and not self._own(c)]
+        undecided = [c + self._max_frame_s + self.t.nav_s for c in self._others_pending()
+                     if c + self._max_frame_s <= self.now]
         if undecided and not self._own(t0):
             self._nav_until = max(self._nav_until, min(self.now, max(undecided)))
         # a sensed onset holds the air until the receiver has its detection
