@@ -341,7 +341,7 @@ class Receiver:
         self.stats = dict(detections=0, decodes=0, segments=0, valid=0, invalid=0,
                           recovered=0, corrected=0, not_for_us=0, refused=0, duplicates=0,
                           acks=0, own=0, combined=0, equalized=0, dereverberated=0, matched=0, overflows=0, skipped_samples=0,
-                          late=0, stale_combined=0)
+                          late=0, stale_combined=0, inside=0)
         # per sender: (chirp sample, seq) of its latest data frame heard (_superseded)
         self._heard_data: dict[int, tuple[int, int]] = {}
         self._buf = np.zeros(0, np.float32)
@@ -361,6 +361,8 @@ class Receiver:
         # ... and decoded ones: a later copy that fails alone (a retry whose
         # ACK is owed again) is read with the copy that was decoded
         self._decoded: deque[tuple[int, np.ndarray]] = deque(maxlen=4)
+        # (chirp start, token end) of the segments decoded lately (_inside_decoded)
+        self._spans: deque[tuple[int, int]] = deque(maxlen=8)
         self.combine_s = float(combine_s)
         self._seg_info: OrderedDict[tuple[int, int], dict[int, _SegInfo]] = OrderedDict()
         self._expected: dict[Any, Expected] = {}
@@ -974,6 +976,7 @@ class Receiver:
         seg = att.segment
         assert seg is not None
         self.stats["segments"] += 1
+        self._spans.append((p.chirp_start, att.end))
         if self.recover:
             a = p.token_start + att.shift
             self._decoded.append((p.chirp_start, self._slice(a, a + max(att.length, HOP * 4)).copy()))
@@ -1093,9 +1096,26 @@ class Receiver:
         out.authenticated = True
         return None
 
+    def _inside_decoded(self, p: _Pending) -> bool:
+        """Is ``p``'s chirp inside the tokens of a segment that decoded? Then
+        it is token audio the scanner took for a chirp (about 1 in 20
+        segments on a clean stream: 6 of 123), not a frame: a second frame
+        cannot begin on the air until the first has ended, and one that did
+        (a collision) seldom decodes. It is still read, and delivered if it
+        decodes; if not, it is not reported as an invalid message (nor as a
+        frame an ACK may answer: nav_events). While it is read it holds the
+        air like any detection (pending_chirps): releasing it early took
+        bench_link seed 0 from 0 collisions to 8."""
+        guard = _chirp_guard_samples(self.frame)
+        return any(c + guard < p.chirp_start < end - guard for c, end in self._spans)
+
     def _reject(self, p: _Pending) -> list[Message]:
         att = p.best
         if att is None or len(att.tokens) < self.min_invalid_tokens:
+            return []
+        if self._inside_decoded(p):
+            self.stats["inside"] += 1
+            log.debug("detection at %.2f s lay inside a decoded segment: not a frame", p.chirp_start / SR)
             return []
         self.stats["invalid"] += 1
         self.nav_events.append(max(att.end, p.token_start) / SR)

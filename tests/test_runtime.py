@@ -201,6 +201,19 @@ def test_duplicates_suppressed_within_window(tx, bundle):
     assert [m.text for m in msgs] == ["<STOP> go"] and msgs[0].valid
 
 
+def test_a_chirp_heard_inside_a_decoded_segment_is_not_a_frame(bundle):
+    """The PS stand-in's audio of this text at seq 8 holds a chirp-like
+    stretch 1.8 s into its tokens: the scanner reports a second detection
+    there. It is read, fails, and is not reported as an invalid message."""
+    tx = Transmitter(bundle=bundle, seq_store=SeqStore(persist=False, start=8))
+    rx = Receiver(bundle=bundle)
+    x = np.concatenate([silence(0.3), tx.synthesize("corrupt me please"), silence(0.3)])
+    msgs = feed_all(rx, x)
+    assert [(m.valid, m.text) for m in msgs] == [(True, "corrupt me please")]
+    assert rx.stats["detections"] == 2 and rx.stats["inside"] == 1 and rx.stats["invalid"] == 0
+    assert rx.pending_chirps == []
+
+
 def test_corrupt_audio_is_never_valid(tx, bundle):
     text = "corrupt me please"
     good = tx.synthesize(text)
