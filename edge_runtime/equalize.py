@@ -79,11 +79,12 @@ def bin_gains(db_per_oct: float, cfg: AudioConfig = AUDIO) -> np.ndarray:
 
 
 def equalized_logmel(x: np.ndarray, noise: np.ndarray | None = None,
-                     cfg: AudioConfig = AUDIO) -> tuple[np.ndarray, float, bool]:
+                     cfg: AudioConfig = AUDIO, flip_late: bool = False) -> tuple[np.ndarray, float, bool]:
     """(log-mel spectrogram of ``x``, the tilt correction applied in
     dB/octave, whether the late tail was suppressed (:mod:`dereverb`)).
     ``noise``: mean mel power of the noise at x's gain (:func:`noise_mel`).
-    With neither, the spectrogram is exactly mel.logmel(x)."""
+    With neither, the spectrogram is exactly mel.logmel(x). ``flip_late``:
+    take the other side of the late-tail gate (a receiver's second opinion)."""
     from . import dereverb
 
     spec = stft(x, cfg)
@@ -93,6 +94,7 @@ def equalized_logmel(x: np.ndarray, noise: np.ndarray | None = None,
     fix = correction(slope(m, noise, cfg))
     # without the noise heard before the chirp a tail cannot be told from noise
     late = noise is not None and dereverb.late_ratio(m, noise, cfg) >= dereverb.LATE_RATIO_GATE
+    late = late != bool(flip_late)
     if fix:
         total = float(power.sum())
         power *= bin_gains(fix, cfg)[None, :]

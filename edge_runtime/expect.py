@@ -26,8 +26,8 @@ coincidence probability ``q`` that is at most 1/32 for this vocabulary (a
 deliberate overestimate: the speakable alphabet has 121 symbols), the chance
 per window is at most the binomial tail ``sum_{i >= a} C(k, i) q^i (1 - q)^(k - i)``
 (:func:`false_match_bound`); for the default ACK (k = 9, a = 7) that is
-1.0e-9 per window, 1.4e-8 per detection over the receiver's 14 windows
-(early, final and combined).
+1.0e-9 per window, 1.5e-8 per detection over the receiver's 15 windows
+(early, final, combined and the second opinion).
 
 numpy + stdlib only.
 """
@@ -131,7 +131,8 @@ def match(logp: np.ndarray, exp: Expected, frame_samples: float) -> align.Alignm
 
 
 def false_match_bound(n_checks: int,
-                      windows: int = framing.EARLY_ATTEMPTS + framing.FINAL_WINDOWS + framing.COMBINED_READS,
+                      windows: int = (framing.EARLY_ATTEMPTS + framing.FINAL_WINDOWS + framing.COMBINED_READS
+                                   + framing.SECOND_OPINIONS),
                       q: float = COINCIDENCE_Q) -> float:
     """Design bound on a wrong frame accepted as the expected one per
     detection: ``windows`` tries, each at most sum_{k >= a} C(n, k) q^k."""

@@ -62,16 +62,17 @@ candidate, and every error the decoder may correct instead of an erasure
 divides that by about 128 / n. The receiver's whole schedule per detection
 (levels x candidate words x erasure counts x windows, all counted by
 :func:`false_accept_bound`: the greedy, erasure and length candidates of up
-to 3 final windows and 3 combined ones (a failed copy averaged with each of
-the two newest earlier failed ones, and with both), plus every shorter
-codeword prefix of each) sums to 7.2e-7 wrong-valid segments per detection, under the
+to 3 final windows, 3 combined ones (a failed copy averaged with each of
+the two newest earlier failed ones, and with both) and 1 second opinion (the
+first final window with the other late-tail choice), plus every shorter
+codeword prefix of each) sums to 8.4e-7 wrong-valid segments per detection, under the
 1e-6 target, before the structural
 checks (header digit ranges: 1/8; speakable parity; dest filter) that reject
 most of the remaining words. A segmented message additionally needs its
 CRC-16 (2^-16) over the reassembled message; an authenticated one its tag
 (2^-36 against forgery). A robot waiting for an ACK also matches the one
 ACK frame it expects (:mod:`edge_runtime.expect`), which adds at most
-``expect.false_match_bound(9)`` = 1.4e-8 per detection while it waits (7 of
+``expect.false_match_bound(9)`` = 1.5e-8 per detection while it waits (7 of
 9 check symbols, each taken to coincide with probability 1/32).
 ``tests/test_framing.py`` checks the formula against
 a Monte-Carlo run at a reduced check count, and ``benchmarks/false_accept.py``
@@ -132,6 +133,7 @@ LENGTH_OFFSETS = (0, -1, 1)
 LENGTH_CANDIDATES = 3     # words per length m +- 1 (receiver._length_candidates)
 COMBINE_WINDOWS = 2       # earlier failed detections a failed one is combined with (receiver._combine)
 COMBINED_READS = 3        # ... each alone, then both together: full-schedule reads per failed detection
+SECOND_OPINIONS = 1       # full-schedule reads of a failed final window with the other late-tail choice (receiver._second_opinion)
 
 
 class FrameError(ValueError):
@@ -230,9 +232,9 @@ def false_accept_bound(levels: Sequence[int] = LEVELS) -> float:
             worst_final = max(worst_final, sum(ball_fraction(n, r, c, e) for e in erasure_steps(c)))
         total += EARLY_ATTEMPTS * worst_early
         words = 1 + (len(LENGTH_OFFSETS) - 1) * LENGTH_CANDIDATES
-        total += (FINAL_WINDOWS + COMBINED_READS) * words * worst_final
+        total += (FINAL_WINDOWS + COMBINED_READS + SECOND_OPINIONS) * words * worst_final
         # open-ended spans: every shorter codeword length, greedy (receiver._decode_span)
-        total += (FINAL_WINDOWS + COMBINED_READS) * len(DATA_LENGTH[lv]) * worst_early
+        total += (FINAL_WINDOWS + COMBINED_READS + SECOND_OPINIONS) * len(DATA_LENGTH[lv]) * worst_early
     return total
 
 

@@ -27,7 +27,7 @@ Protocol, per robot:
 * **Matched ACKs.** A sender knows every symbol of the ACK it waits for, so
   its receiver also accepts a detection that holds that one frame with a few
   errors more than the FEC repairs (:mod:`edge_runtime.expect`; its own
-  false-match bound, 1.4e-8 per detection).
+  false-match bound, 1.5e-8 per detection).
 * **Listen before talk** (802.11's DCF, in seconds instead of microseconds).
   The air is busy while this robot's receiver has a detection in progress
   (a chirp was found), or the short-term energy is ``busy_db`` over the noise

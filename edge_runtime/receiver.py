@@ -341,7 +341,7 @@ class Receiver:
         self.stats = dict(detections=0, decodes=0, segments=0, valid=0, invalid=0,
                           recovered=0, corrected=0, not_for_us=0, refused=0, duplicates=0,
                           acks=0, own=0, combined=0, equalized=0, dereverberated=0, matched=0, overflows=0, skipped_samples=0,
-                          late=0, stale_combined=0, inside=0)
+                          late=0, stale_combined=0, inside=0, second_opinion=0)
         # per sender: (chirp sample, seq) of its latest data frame heard (_superseded)
         self._heard_data: dict[int, tuple[int, int]] = {}
         self._buf = np.zeros(0, np.float32)
@@ -693,11 +693,12 @@ class Receiver:
         return self._read(p, lp, lp.argmax(axis=1), n_real, n, shift)
 
     def _asr(self, x: np.ndarray, drift: float, start: int,
-             noise_mel: np.ndarray | None = None) -> tuple[np.ndarray | None, int]:
+             noise_mel: np.ndarray | None = None, flip_late: bool = False) -> tuple[np.ndarray | None, int]:
         """CTC log-posteriors of the window ``x`` (receiver samples from
         ``start``, resampled by the detection's ``drift``), and the receiver
         samples they span; (None, 0) for a window too short or a model failure.
-        ``noise_mel``: the noise before the chirp, for the tilt equaliser."""
+        ``noise_mel``: the noise before the chirp, for the tilt equaliser.
+        ``flip_late``: the other side of the late-tail gate (``_second_opinion``)."""
         n_real = len(x)
         ratio = 1.0
         if abs(drift) > 1e-3 and n_real > 1:
@@ -714,7 +715,8 @@ class Receiver:
             if self.equalize:
                 xn = normalize_rms(x)
                 gain2 = float(np.mean(xn.astype(np.float64) ** 2) / max(np.mean(x.astype(np.float64) ** 2), 1e-20))
-                feats, fix, late = equalize.equalized_logmel(xn, None if noise_mel is None else noise_mel * gain2)
+                feats, fix, late = equalize.equalized_logmel(xn, None if noise_mel is None else noise_mel * gain2,
+                                                             flip_late=flip_late)
                 self.stats["equalized"] += bool(fix)
                 self.stats["dereverberated"] += late
             else:
@@ -771,6 +773,7 @@ class Receiver:
         for w in (p.best, p.longest):
             if w is not None and w.logp is not None and all(w is not v for v in windows):
                 windows.append(w)
+        first = next((w for w in windows if w.logp is not None), None)
         # windows read early (``_early``) already had it, and count in the budget;
         # a window whose ASR call failed has nothing to read
         windows = [w for w in windows if not w.full_done and w.logp is not None]
@@ -781,7 +784,33 @@ class Receiver:
                 self.stats["recovered"] += 1
                 log.debug("detection at %.2f s decoded by the full FEC schedule", p.chirp_start / SR)
                 return att
-        return None
+        return self._second_opinion(p, first) if first is not None else None
+
+    def _second_opinion(self, p: _Pending, w: _Attempt) -> _Attempt | None:
+        """The first final window once more, through the ASR with the other
+        side of the late-tail gate (module dereverb), and the full schedule
+        (framing.SECOND_OPINIONS in the false-accept budget). The gate is a
+        hard call on one statistic: under a diffuse RT60 2.5 s tail it lets
+        some tails through, and on frames it leaves alone a suppressed read
+        is a second, different look at the same audio. bench_streams
+        (100 messages a row, seed 0): RT60 2.5 s 94 -> 98, mixed -5 dB
+        98 -> 99, sim. room 1 m 95 -> 97, 3 m 82 -> 84, measured rooms
+        69 -> 71, no message lost, 0 wrong valid (docs/frame_v2.md)."""
+        if not self.equalize or framing.SECOND_OPINIONS < 1:
+            return None
+        start = p.token_start + w.shift
+        lp, n_real = self._asr(self._slice(start, start + w.length), p.drift, start, p.noise_mel,
+                               flip_late=True)
+        if lp is None:
+            return None
+        att = self._read(p, lp, lp.argmax(axis=1), n_real, w.length, w.shift, full=True)
+        if att.segment is None and self._expected and att.logp is not None:
+            att = self._match(p, att)
+        if att.segment is None:
+            return None
+        self.stats["second_opinion"] += 1
+        log.debug("detection at %.2f s decoded by the second opinion", p.chirp_start / SR)
+        return att
 
     def _remember_failed(self, p: _Pending) -> None:
         w = p.longest

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from edge_runtime import equalize, mel
+from edge_runtime.config import AUDIO
 from edge_runtime.preamble import message_offset
 from edge_runtime.seqstate import SeqStore
 from helpers import feed_all, silence
@@ -143,3 +144,17 @@ def test_suppress_removes_the_late_tail_only():
     assert np.allclose(out[:late - 1], m[:late - 1])             # direct and early: untouched
     assert np.all(out[late:60] <= dereverb.FLOOR * m[late:60] * 1.001)   # the late tail: down to the floor
     assert np.all(out >= dereverb.FLOOR * m - 1e-9)
+
+
+@needs_models
+def test_flip_late_takes_the_other_side_of_the_gate(tts_windows):
+    """The receiver's second opinion: the same window with the late-tail
+    suppression the gate did not choose (and without the one it chose)."""
+    x = tts_windows[2][0]
+    noise = np.full(AUDIO.n_mels, 1e-6, np.float32)
+    plain, _, late = equalize.equalized_logmel(x, noise)
+    other, _, flipped = equalize.equalized_logmel(x, noise, flip_late=True)
+    assert flipped is (not late)
+    assert not np.allclose(plain, other)
+    back, _, _ = equalize.equalized_logmel(x, noise, flip_late=False)
+    np.testing.assert_array_equal(back, plain)

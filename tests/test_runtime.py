@@ -214,6 +214,34 @@ def test_a_chirp_heard_inside_a_decoded_segment_is_not_a_frame(bundle):
     assert rx.pending_chirps == []
 
 
+def test_a_failed_detection_gets_one_second_opinion(tx, bundle, monkeypatch):
+    """The second opinion (the first final window with the other late-tail
+    choice) runs once per failed detection, as framing.false_accept_bound
+    counts it, and never for one that decoded."""
+    flips = []
+    real = Receiver._asr
+
+    def counting(self, x, drift, start, noise_mel=None, flip_late=False):
+        flips.append(flip_late)
+        return real(self, x, drift, start, noise_mel, flip_late)
+
+    monkeypatch.setattr(Receiver, "_asr", counting)
+    good = tx.synthesize("second opinion")
+    off = preamble.message_offset()
+    other = synth.synthesize([vocab.TOKEN_TO_ID["z"]]) * 0.9
+    bad = good.copy()
+    for k in range(4, 14):
+        a = off + k * AUDIO.chip_samples
+        bad[a : a + AUDIO.chip_samples] = other
+    rx = Receiver(bundle=bundle)
+    msgs = feed_all(rx, np.concatenate([silence(0.3), bad, silence(0.3)]))
+    assert not valid(msgs) and rx.stats["detections"] == 1
+    assert flips.count(True) == framing.SECOND_OPINIONS and rx.stats["second_opinion"] == 0
+    flips.clear()
+    msgs = feed_all(Receiver(bundle=bundle), np.concatenate([silence(0.3), good, silence(0.3)]))
+    assert [m.text for m in valid(msgs)] == ["second opinion"] and True not in flips
+
+
 def test_corrupt_audio_is_never_valid(tx, bundle):
     text = "corrupt me please"
     good = tx.synthesize(text)
