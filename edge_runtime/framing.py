@@ -97,12 +97,16 @@ MAX_SEGMENTS = 64
 # A copy of a sender's latest message heard within this long of the previous
 # copy is a retransmission, not a new message (Reassembler; a link's retries
 # must all start within it: link.LinkTiming.retry_span_s). On an air shared
-# by three robots in noise, tries of one message are 15-20 s apart, and a 55 s
-# retry span (RETRY_S 60) cut fourth tries: bench_link.py seeds 0/1/2
-# acknowledged 93.3/91.7/88.3 % then, 96.7/98.3/96.7 % now (docs/link.md).
-# Safe to be long: only a copy of the sender's *latest* message, same seq
-# and payload, is a retransmission.
-RETRY_S = 120.0
+# by three robots in noise, tries of one message are 15-20 s apart, but a
+# robot that keeps losing the air waits far longer: at RETRY_S 120 (115 s
+# span) bench_link.py seeds 0-9 gave up 3 messages after their third try,
+# on a span that ran out (595/600 acknowledged); at 240, 599/600, and the
+# one miss had its 4 tries (docs/link.md). Safe to be long: only a copy of
+# the sender's *latest* message, same seq mod 16 and payload, is a
+# retransmission, so a new message is swallowed only if it repeats the
+# payload of one 16 (32, ...) messages earlier and the receiver missed
+# every message between them.
+RETRY_S = 240.0
 SEQ_MOD = 16            # seq bits on the air (16 bits with authentication)
 AUTH_SEQ_MOD = 1 << 16
 LEVELS = (1, 2, 3)
