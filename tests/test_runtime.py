@@ -37,6 +37,18 @@ def valid(msgs):
     return [m for m in msgs if m.valid]
 
 
+def with_chips_replaced(wav: np.ndarray, chips: range) -> np.ndarray:
+    """A copy of a transmission with these token chips (0 = SOS) overwritten
+    by another token's audio: that many symbol errors, in place."""
+    out = wav.copy()
+    other = synth.synthesize([vocab.TOKEN_TO_ID["z"]]) * 0.9
+    off = preamble.message_offset()
+    for k in chips:
+        a = off + k * AUDIO.chip_samples
+        out[a : a + AUDIO.chip_samples] = other
+    return out
+
+
 LONG = ("the quick brown fox jumps over the lazy dog, then <GOTO> 42 and <STOP>; "
         "all robots <ACK> please")          # 96 tokens: 3 segments
 LONG2 = "forty one tokens or more make two segments"   # 42 tokens
@@ -227,12 +239,7 @@ def test_a_failed_detection_gets_one_second_opinion(tx, bundle, monkeypatch):
 
     monkeypatch.setattr(Receiver, "_asr", counting)
     good = tx.synthesize("second opinion")
-    off = preamble.message_offset()
-    other = synth.synthesize([vocab.TOKEN_TO_ID["z"]]) * 0.9
-    bad = good.copy()
-    for k in range(4, 14):
-        a = off + k * AUDIO.chip_samples
-        bad[a : a + AUDIO.chip_samples] = other
+    bad = with_chips_replaced(good, range(4, 14))
     rx = Receiver(bundle=bundle)
     msgs = feed_all(rx, np.concatenate([silence(0.3), bad, silence(0.3)]))
     assert not valid(msgs) and rx.stats["detections"] == 1
@@ -246,18 +253,12 @@ def test_corrupt_audio_is_never_valid(tx, bundle):
     text = "corrupt me please"
     good = tx.synthesize(text)
     off = preamble.message_offset()
-    other = synth.synthesize([vocab.TOKEN_TO_ID["z"]]) * 0.9
     # one payload chip (token 6) replaced by another token's: the FEC corrects it
-    one = good.copy()
-    a = off + 6 * AUDIO.chip_samples
-    one[a : a + AUDIO.chip_samples] = other
+    one = with_chips_replaced(good, range(6, 7))
     msgs = feed_all(Receiver(bundle=bundle), np.concatenate([silence(0.3), one, silence(0.3)]))
     assert [(m.valid, m.text) for m in msgs] == [(True, text)] and msgs[0].corrected >= 1
     # ten chips replaced: past what the default level corrects, never valid
-    bad = good.copy()
-    for k in range(4, 14):
-        a = off + k * AUDIO.chip_samples
-        bad[a : a + AUDIO.chip_samples] = other
+    bad = with_chips_replaced(good, range(4, 14))
     rx = Receiver(bundle=bundle)
     msgs = feed_all(rx, np.concatenate([silence(0.3), bad, silence(0.3)]))
     assert not valid(msgs)
