@@ -43,7 +43,9 @@ Protocol, per robot:
   share a slot number *and* a round, so robots numbered 1..4 never do (with
   random slots, CW 32, two contenders met in the same slot 1 time in 32, and
   with DCF's frozen counters that was 6-12 % of data frames on the benchmark
-  air). No growth per retry: most losses here are noise, not collisions. An
+  air). A retry draws from a smaller window (CW 4), not a larger one: most
+  losses here are noise, not collisions, and a message that has waited a try
+  already should not wait longer; it also bounds the give-up. An
   ACK that had to wait for the air also waits for its slot, so two owed ACKs
   do not answer together. After each of its own data frames a robot draws a
   post-backoff, so a busy sender cannot hog the air. An ACK waits only
@@ -108,8 +110,11 @@ class LinkTiming:
     slot_s: float = 0.1
     classes: int = 4           # slots per backoff round; a robot speaks in slot id % classes
     slot_start_s: float = 0.04  # a robot starts within this of its slot's start (> one 20 ms audio step)
-    cw_min: int = 8            # backoff window, rounds (first try)
-    cw_max: int = 8            # no growth: most losses are noise, not collisions, and a give-up stays < 30 s
+    cw: int = 8                # backoff window, rounds: a first try on a busy air, and the post-backoff
+    # a retry's window: no growth (most losses are noise, not collisions), and
+    # smaller, so that 4 tries to a robot that is not there end well inside
+    # the 30 s a CLI has (with cw 8: median 26.8 s, max 29.6 s of 40 seeds)
+    cw_retry: int = 4
     ack_margin_s: float = 0.7  # ack wait = decode + sifs + ACK air time + decode + this
     ack_stale_s: float = 3.0   # an ACK not on the air this long after its message is dropped (the sender retries by then)
     echo_s: float = 0.1        # after our own transmission (its 0.15 s tail included): audio I/O latency
@@ -457,7 +462,7 @@ class LinkCore:
         return self.queue[0] if self.queue else None
 
     def _draw_backoff(self, tries: int) -> None:
-        cw = min(self.t.cw_max, int(round(self.t.cw_min * 1.5 ** max(0, int(tries)))))
+        cw = self.t.cw_retry if tries else self.t.cw
         self._backoff = int(self.rng.integers(0, cw))
         self._round_clock = 0.0
 
