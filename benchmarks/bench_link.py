@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from collections import Counter
@@ -362,6 +363,8 @@ def main(argv: list[str] | None = None) -> int:
         r = run(s, bundle, a.snr_db, a.per_pair, a.seed, timing, ack_fec=a.ack_fec)
         r["ack_fec"] = a.ack_fec
         r["wall_s"] = time.perf_counter() - t0
+        # a few decisions at -7.5 dB flip with the thread count: runs compare only under the same
+        r["omp_num_threads"] = os.environ.get("OMP_NUM_THREADS")
         print(format_result(r), flush=True)
         out.append(r)
     if a.json:
