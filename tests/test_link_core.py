@@ -74,14 +74,13 @@ def test_give_up_is_bounded_by_the_retry_window(bundle):
     """4 tries to a robot that is not there: whatever the seed draws, the
     retries' backoffs (CW 4 rounds) keep the give-up well inside the 30 s a
     CLI has, and the seeds differ by no more than those backoffs."""
-    t, plan = LinkTiming(), [(3, vocab.encode("<GOTO> bay 3"))]
-    times = []
+    from benchmarks.bench_giveup import give_up_s
+
+    t, times = LinkTiming(), []
     for seed in (0, 1, 2, 3):
-        rs = [bl.make_robot(i, bundle, plan if i == 1 else [], True, seed, t) for i in (1, 2)]
-        bl.simulate(rs, bl.Air(40.0, 0.0, seed), 35.0, progress=False)
-        out = rs[0].sent[0]
-        assert out.state == "failed" and out.tries == 4
-        times.append(out.latency_s)
+        s, tries = give_up_s(bundle, "<GOTO> bay 3", seed)    # raises unless it gave up
+        assert tries == 4
+        times.append(s)
     spread = 3 * (t.cw_retry - 1) * t.classes * t.slot_s
     assert max(times) - min(times) <= spread + 0.05, times
     assert max(times) < 26.0, times
