@@ -786,6 +786,15 @@ class Receiver:
                 return att
         return self._second_opinion(p, first) if first is not None else None
 
+    def _full_read(self, p: _Pending, lp: np.ndarray, n_real: int, length: int, shift: int) -> _Attempt:
+        """The full FEC schedule on a fresh ASR read (combined or second
+        opinion), then, if it fails, the frames a link expects (an ACK;
+        counted in expect.false_match_bound)."""
+        att = self._read(p, lp, lp.argmax(axis=1), n_real, length, shift, full=True)
+        if att.segment is None and self._expected and att.logp is not None:
+            att = self._match(p, att)
+        return att
+
     def _second_opinion(self, p: _Pending, w: _Attempt) -> _Attempt | None:
         """The first final window once more, through the ASR with the other
         side of the late-tail gate (module dereverb), and the full schedule
@@ -803,9 +812,7 @@ class Receiver:
                                flip_late=True)
         if lp is None:
             return None
-        att = self._read(p, lp, lp.argmax(axis=1), n_real, w.length, w.shift, full=True)
-        if att.segment is None and self._expected and att.logp is not None:
-            att = self._match(p, att)
+        att = self._full_read(p, lp, n_real, w.length, w.shift)
         if att.segment is None:
             return None
         self.stats["second_opinion"] += 1
@@ -861,9 +868,7 @@ class Receiver:
             lp, n_real = self._asr(mean, p.drift, a, p.noise_mel)
             if lp is None:
                 continue
-            att = self._read(p, lp, lp.argmax(axis=1), n_real, cur.length, cur.shift, full=True)
-            if att.segment is None and self._expected and att.logp is not None:
-                att = self._match(p, att)       # an expected ACK (counted in expect.false_match_bound)
+            att = self._full_read(p, lp, n_real, cur.length, cur.shift)
             if att.segment is not None and self._superseded(att.segment, max(c[4] for c in group), p):
                 # the old copies read alone through a different frame: that
                 # message is not on the air now (its sender has moved on)
