@@ -241,7 +241,8 @@ def test_payloads(n: int, seed: int = 0, random_frac: float = 0.5,
 class Condition:
     name: str
     snr_db: float | None = None
-    noise: str = "mixed"          # "mixed" (white+pink+brown) or "real" (realdata/noise)
+    noise: str = "mixed"          # "real" (realdata/noise), or a kind exporter.channel.colored_noise
+                                  # makes: "mixed" (white+pink+brown) or a texture ("babble", "bursts", ...)
     room: bool = False            # convolve each transmission with a realdata RIR
     drift: float = 0.0            # receiver clock (1 + drift) x the sender's
     clip: float | None = None     # hard clip level (the token audio peaks at 0.9)
@@ -291,6 +292,13 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     # the highs, a muffled one the lows): +-6 dB/octave about 1.1 kHz, in a
     # simulated 1 m room.
     Condition("tilt6_simroom_1m_real_10dB", snr_db=10.0, noise="real", sim_room_m=1.0, tilt_db_oct=6.0),
+    # Synthetic non-stationary noise (exporter.channel.texture_noise): design
+    # data for receiver stages meant for the real recordings, which stay
+    # evaluation-only.
+    Condition("babble_0dB", snr_db=0.0, noise="babble"),
+    Condition("babble_-5dB", snr_db=-5.0, noise="babble"),
+    Condition("bursts_-5dB", snr_db=-5.0, noise="bursts"),
+    Condition("clicks_-5dB", snr_db=-5.0, noise="clicks"),
 ]}
 
 
@@ -424,7 +432,7 @@ def build_stream(synth: Synth, texts: Sequence[str], cond: Condition, seed: int 
             noise = loop.read(len(x))
             sources += sorted(loop.used)
         else:
-            noise = ch.colored_noise(len(x), "mixed", rng)
+            noise = ch.colored_noise(len(x), cond.noise, rng)
         x = (x + noise * np.float32(np.sqrt(ps / 10 ** (cond.snr_db / 10)))).astype(np.float32)
     return Stream(x, sent, cond, seed, sources)
 

@@ -40,7 +40,7 @@ def test_noise_loop_is_chunk_size_independent():
     assert 0.9 < np.std(a) < 1.1 and np.all(np.isfinite(a))
 
 
-@pytest.mark.parametrize("name", ["mixed_5dB", "drift+2%", "drift-2%", "room_real_10dB", "clip",
+@pytest.mark.parametrize("name", ["mixed_5dB", "drift+2%", "drift-2%", "room_real_10dB", "clip", "babble_-5dB",
                                   "simroom_3m_real_5dB"])
 def test_stream_places_chirps_where_it_says(ps_synth, name):
     if S.CONDITIONS[name].sim_room_m:
