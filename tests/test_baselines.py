@@ -89,3 +89,38 @@ def test_whisper_round_trip():
         assert word in text
     assert "three" in text or "3" in text
     assert time.perf_counter() - t0 < 30
+
+
+@needs_ggwave
+def test_ggwave_receive_stream_finds_every_message_in_time():
+    from exporter.baselines import GGWaveLink
+
+    link = GGWaveLink("fastest")
+    texts = ["go to bay 3", "#abc#", "go to bay 3"]     # a repeat is a second message
+    parts, spans = [np.zeros(5000, np.float32)], []
+    for t in texts:
+        start = sum(map(len, parts)) / SAMPLE_RATE
+        parts += [link.transmit(t), np.zeros(7000, np.float32)]
+        spans.append((start, sum(map(len, parts[:-1])) / SAMPLE_RATE))
+    x = np.concatenate(parts)
+    x = x + np.random.default_rng(0).normal(0, 0.01, len(x)).astype(np.float32)
+    got = link.receive_stream(x)
+    assert [t for _, t in got] == texts
+    # reported once its end marker has been heard, inside its own waveform
+    # (which ends in a short fade) or just after: streams.score matches by time
+    assert all(a + 0.3 < at < b + 0.3 for (at, _), (a, b) in zip(got, spans)), (got, spans)
+    assert link.receive_stream(np.zeros(SAMPLE_RATE, np.float32)) == []
+
+
+@needs_ggwave
+def test_bench_vs_ggwave_scores_ggwave_on_the_stream_it_was_sent():
+    from benchmarks import bench_vs_ggwave as B
+    from benchmarks import streams as S
+    from exporter.baselines import GGWaveLink
+
+    payloads = S.test_payloads(4, seed=3)
+    r = B.ggwave_condition(GGWaveLink("fastest"), payloads, S.CONDITIONS["clean"], seed=3)
+    assert r["n"] == 4 and r["em"] == 4 and r["wrong_valid"] == 0 and r["misplaced"] == 0
+    # at -25 dB it loses messages, and what it outputs is scored, not assumed right
+    r = B.ggwave_condition(GGWaveLink("fastest"), payloads, S.Condition("m25", snr_db=-25.0), seed=3)
+    assert r["em"] < 4

@@ -124,6 +124,25 @@ class GGWaveLink:
             self._gg.free(inst)
         return None
 
+    def receive_stream(self, wav16k: np.ndarray) -> list[tuple[float, str]]:
+        """Every payload one decoder instance finds in a long 16 kHz stream,
+        as a robot listening all the time would: (stream time in s of the end
+        of the frame that completed it, text)."""
+        x = np.nan_to_num(np.asarray(wav16k, dtype=np.float32).reshape(-1), nan=0.0, posinf=0.0, neginf=0.0)
+        wav48 = np.clip(_resample_poly(x, _UP, _DOWN).astype(np.float32), -1.0, 1.0)
+        pad = (-len(wav48)) % self._frame + 8 * self._frame   # whole frames, then room for the end marker
+        wav48 = np.concatenate([wav48, np.zeros(pad, np.float32)])
+        out: list[tuple[float, str]] = []
+        inst = self._gg.init()
+        try:
+            for k in range(0, len(wav48), self._frame):
+                res = self._gg.decode(inst, wav48[k : k + self._frame].tobytes())
+                if res:
+                    out.append(((k + self._frame) / GGWAVE_RATE, bytes(res).decode("utf-8", errors="replace")))
+        finally:
+            self._gg.free(inst)
+        return out
+
     def chars_per_second(self, text: str) -> float:
         return len(text) / (len(self.transmit(text)) / SAMPLE_RATE)
 

@@ -1,0 +1,179 @@
+"""Artoo against GGWave on the same streams: does Artoo deliver wherever
+GGWave delivers, and where does it deliver when GGWave does not?
+
+    python benchmarks/bench_vs_ggwave.py [--n 100] [--seed 0] [--conditions LIST]
+        [--profiles normal,robust] [--protocols normal,fast,fastest] [--json FILE]
+
+Every system gets the same messages (benchmarks/streams.py: half held-out
+corpus messages, half uniformly random payloads), strung into one stream per
+condition with the same gaps and the same channel (noise, rooms, drift,
+reverb, seeded per condition), and is decoded the way a robot would listen:
+Artoo by the real streaming Receiver, GGWave (PyPI ggwave, its audible
+protocols, exporter/baselines/ggwave_link.py) by one decoder instance fed the
+whole stream. Exact match, scored by streams.score (text and time); anything
+else a system reports as valid counts as wrong valid (GGWave has no check
+over its payload, so everything it outputs is "valid").
+
+GGWave sends one byte per symbol, a robot command as the placeholder "#"
+(benchmarks/rates.py): its payload is never longer than Artoo's, and two
+commands are never told apart, which can only flatter it. Rates count all air
+time (Artoo: lead, chirp, header, parity, tail and the gaps between segments;
+GGWave: its whole waveform) over these messages, so long random payloads
+weigh in; benchmarks/rates.py has the 8-16-symbol rates.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, Sequence
+
+REPO = Path(__file__).resolve().parents[1]
+if not __package__ and str(REPO) not in sys.path:  # run as a script (python benchmarks/x.py)
+    sys.path.insert(0, str(REPO))
+
+from benchmarks import rates as R  # noqa: E402
+from benchmarks import streams as S  # noqa: E402
+from edge_runtime import profiles  # noqa: E402
+from edge_runtime.config import AUDIO, FRAME  # noqa: E402
+from edge_runtime.seqstate import SeqStore  # noqa: E402
+
+DEFAULT_CONDITIONS = ("clean,mixed_-5dB,mixed_-10dB,drift+2%,drift-2%,reverb_rt60_2.5s,"
+                      "simroom_1m_real_10dB,simroom_3m_real_5dB,room_real_10dB")
+
+
+class GGWaveSynth:
+    """streams.Synth's interface for one GGWave protocol: (audio, samples to
+    its end). No lead silence: its start marker is where it starts."""
+
+    frame = replace(FRAME, lead_s=0.0)   # streams.build_stream places chirps lead_s in
+
+    def __init__(self, link: Any) -> None:
+        self.link = link
+        self._cache: dict[tuple[int, ...], Any] = {}
+
+    def __call__(self, ids: Sequence[int]) -> tuple[Any, int]:
+        key = tuple(ids)
+        if key not in self._cache:
+            self._cache[key] = self.link.transmit(R.ggwave_text(list(key)))
+        wav = self._cache[key]
+        return wav, len(wav)
+
+
+def ggwave_condition(link: Any, payloads: list[list[int]], cond: S.Condition, seed: int) -> dict:
+    """One condition's stream through one GGWave protocol, scored like Artoo's."""
+    synth = GGWaveSynth(link)
+    stream = S.build_stream(synth, payloads, cond, seed)
+    for s, ids in zip(stream.sent, payloads):    # score against what GGWave was given
+        s.text = R.ggwave_text(ids)
+    t0 = time.perf_counter()
+    got = [S.Received(text, True, t, t, t, 1.0) for t, text in link.receive_stream(stream.wav)]
+    wall = time.perf_counter() - t0
+    sc = S.score(stream.sent, got)
+    return dict(condition=cond.name, describe=cond.describe(), stream_s=stream.seconds,
+                rx_wall_s=wall, **sc.to_dict())
+
+
+def run(n: int, seed: int, conditions: list[str], artoo_profiles: list[str], protocols: list[str],
+        models_dir: str | None = None, log: Any = None) -> dict:
+    from edge_runtime import Transmitter
+    from exporter.baselines.ggwave_link import GGWaveLink, ggwave_available
+
+    payloads = S.test_payloads(n, seed)
+    n_sym = sum(map(len, payloads))
+    conds = S.resolve_conditions(conditions)
+    systems: list[dict] = []
+    bundle = S.load_bundle(models_dir) if artoo_profiles else None
+    for name in artoo_profiles:
+        tx = Transmitter(bundle=bundle, profile=name, seq_store=SeqStore(persist=False, start=0))
+        secs = sum(R.artoo_seconds(tx, p) for p in payloads)
+        synth = S.Synth(tx)
+        rows = []
+        for cond in conds:
+            t0 = time.perf_counter()
+            rows.append(S.run_condition(bundle, synth, payloads, cond, seed))
+            if log:
+                log(f"  artoo-{name} {cond.name}: EM {rows[-1]['em_rate']:.1%}, "
+                    f"wrong valid {rows[-1]['wrong_valid']}, {time.perf_counter() - t0:.0f} s")
+        systems.append(dict(system=f"artoo-{name}", air_s=secs, symbols_per_s=n_sym / secs, rows=rows))
+    if protocols and not ggwave_available():
+        raise SystemExit("bench_vs_ggwave: ggwave is not installed (pip install ggwave scipy)")
+    for proto in protocols:
+        link = GGWaveLink(proto)
+        secs = sum(len(link.transmit(R.ggwave_text(p))) for p in payloads) / AUDIO.sample_rate
+        rows = []
+        for cond in conds:
+            t0 = time.perf_counter()
+            rows.append(ggwave_condition(link, payloads, cond, seed))
+            if log:
+                log(f"  ggwave-{proto} {cond.name}: EM {rows[-1]['em_rate']:.1%}, "
+                    f"wrong valid {rows[-1]['wrong_valid']}, {time.perf_counter() - t0:.0f} s")
+        systems.append(dict(system=f"ggwave-{proto}", air_s=secs, symbols_per_s=n_sym / secs, rows=rows))
+    return dict(n=n, seed=seed, symbols=n_sym, conditions=[c.name for c in conds],
+                describe={c.name: c.describe() for c in conds}, systems=systems)
+
+
+def format_report(res: dict) -> str:
+    systems = res["systems"]
+    names = [s["system"] for s in systems]
+    w = max(12, *(len(n) for n in names))
+    lines = [f"Artoo and GGWave on the same streams: {res['n']} messages per row (half uniformly random "
+             f"payloads), seed {res['seed']}; exact-match delivery, wrong valid in brackets",
+             f"{'condition':<28}" + "".join(f"{n:>{w + 2}}" for n in names)]
+    by = {s["system"]: {r["condition"]: r for r in s["rows"]} for s in systems}
+    for c in res["conditions"]:
+        cells = [by[n][c] for n in names]
+        lines.append(f"{c:<28}" + "".join(f"{100 * r['em_rate']:>{w - 4}.0f}% ({r['wrong_valid']:>2})" for r in cells))
+    lines.append(f"{'symbols/s, all air time':<28}" + "".join(f"{s['symbols_per_s']:>{w + 2}.2f}" for s in systems))
+    art = [n for n in names if n.startswith("artoo")]
+    gg = [n for n in names if n.startswith("ggwave")]
+    if art and gg:
+        lines.append("")
+        for a in art:
+            behind = [f"{c} ({100 * by[a][c]['em_rate']:.0f} vs {max(100 * by[g][c]['em_rate'] for g in gg):.0f})"
+                      for c in res["conditions"] if by[a][c]["em_rate"] < max(by[g][c]["em_rate"] for g in gg)]
+            lines.append(f"{a} delivers less than the best GGWave protocol on: " + (", ".join(behind) or "none"))
+    wrong = {n: sum(r["wrong_valid"] for r in by[n].values()) for n in names}
+    lines.append("wrong valid over all rows: " + ", ".join(f"{n} {v}" for n, v in wrong.items()))
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="bench_vs_ggwave", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--n", type=int, default=100, help="messages per row (default 100)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--conditions", default=DEFAULT_CONDITIONS,
+                    help=f"comma-separated streams.py conditions (real_0dB: every recording); default {DEFAULT_CONDITIONS}")
+    ap.add_argument("--profiles", default="normal,robust", help="Artoo profiles ('' for none)")
+    ap.add_argument("--protocols", default="normal,fast,fastest", help="GGWave protocols ('' for none)")
+    ap.add_argument("--models", default=None, help="Artoo models directory (default: the shipped models)")
+    ap.add_argument("--json", metavar="FILE", help="also write the full results as JSON")
+    a = ap.parse_args(argv)
+    split = lambda s: [x.strip() for x in s.split(",") if x.strip()]  # noqa: E731
+    profs, protos = split(a.profiles), split(a.protocols)
+    for p in profs:
+        if p not in profiles.PROFILES:
+            ap.error(f"unknown profile {p!r}; profiles are: {', '.join(profiles.PROFILES)}")
+    from exporter.baselines.ggwave_link import PROTOCOLS
+    for p in protos:
+        if p not in PROTOCOLS:
+            ap.error(f"unknown GGWave protocol {p!r}; protocols are: {', '.join(PROTOCOLS)}")
+    try:
+        conds = [c.name for c in S.resolve_conditions(split(a.conditions))]
+    except KeyError as e:
+        ap.error(f"unknown condition {e}; see benchmarks/bench_streams.py --help")
+    if a.n < 1 or not (profs or protos):
+        ap.error("need --n >= 1 and at least one profile or protocol")
+    res = run(a.n, a.seed, conds, profs, protos, a.models,
+              log=lambda s: print(s, file=sys.stderr, flush=True))
+    print(format_report(res))
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
