@@ -571,13 +571,18 @@ def run_condition(bundle: Any, synth: Synth, texts: Sequence[str], cond: Conditi
     res = dict(condition=cond.name, describe=cond.describe(), stream_s=stream.seconds,
                rx_wall_s=wall, rtf=wall / stream.seconds, stats=dict(rx.stats),
                sources=stream.sources, **sc.to_dict())
-    if cond.room:   # per room
-        per: dict[str, list[int]] = {}
-        hit = {s.text for s in stream.sent} - set(sc.missed)
-        for s in stream.sent:
-            per.setdefault(Path(s.rir or "").stem, []).append(int(s.text in hit))
-        res["per_room_em"] = {k: float(np.mean(v)) for k, v in per.items()}
+    if cond.room:
+        res["per_room_em"] = per_room_em(stream.sent, sc)
     return res
+
+
+def per_room_em(sent: Sequence[Sent], sc: Score) -> dict[str, float]:
+    """Exact-match rate per measured room (the RIR each message went through)."""
+    per: dict[str, list[int]] = {}
+    hit = {s.text for s in sent} - set(sc.missed)
+    for s in sent:
+        per.setdefault(Path(s.rir or "").stem, []).append(int(s.text in hit))
+    return {k: float(np.mean(v)) for k, v in per.items()}
 
 
 def run_noise_only(bundle: Any, seconds: float = 60.0, seed: int = 0) -> dict:
