@@ -73,8 +73,11 @@ def ggwave_condition(link: Any, payloads: list[list[int]], cond: S.Condition, se
     got = [S.Received(text, True, t, t, t, 1.0) for t, text in link.receive_stream(stream.wav)]
     wall = time.perf_counter() - t0
     sc = S.score(stream.sent, got)
-    return dict(condition=cond.name, describe=cond.describe(), stream_s=stream.seconds,
-                rx_wall_s=wall, **sc.to_dict())
+    res = dict(condition=cond.name, describe=cond.describe(), stream_s=stream.seconds,
+               rx_wall_s=wall, **sc.to_dict())
+    if cond.room:
+        res["per_room_em"] = S.per_room_em(stream.sent, sc)
+    return res
 
 
 def run(n: int, seed: int, conditions: list[str], artoo_profiles: list[str], protocols: list[str],
@@ -124,9 +127,21 @@ def format_report(res: dict) -> str:
              f"payloads), seed {res['seed']}; exact-match delivery, wrong valid in brackets",
              f"{'condition':<28}" + "".join(f"{n:>{w + 2}}" for n in names)]
     by = {s["system"]: {r["condition"]: r for r in s["rows"]} for s in systems}
+    def cell(em: float, wrong: int) -> str:
+        return f"{100 * em:>{w - 4}.0f}% ({wrong:>2})"
+
     for c in res["conditions"]:
         cells = [by[n][c] for n in names]
-        lines.append(f"{c:<28}" + "".join(f"{100 * r['em_rate']:>{w - 4}.0f}% ({r['wrong_valid']:>2})" for r in cells))
+        lines.append(f"{c:<28}" + "".join(cell(r["em_rate"], r["wrong_valid"]) for r in cells))
+        if all("per_room_em" in r for r in cells):
+            for room in cells[0]["per_room_em"]:
+                lines.append(f"  {room[:26]:<26}" + "".join(f"{100 * r['per_room_em'][room]:>{w - 4}.0f}%     "
+                                                           for r in cells))
+    real = [c for c in res["conditions"] if c.startswith("real_")]
+    if len(real) > 1:   # every recording of real_<snr>dB, pooled
+        pooled = [(sum(by[n][c]["em"] for c in real) / sum(by[n][c]["n"] for c in real),
+                   sum(by[n][c]["wrong_valid"] for c in real)) for n in names]
+        lines.append(f"{'all ' + str(len(real)) + ' recordings':<28}" + "".join(cell(*p) for p in pooled))
     lines.append(f"{'symbols/s, all air time':<28}" + "".join(f"{s['symbols_per_s']:>{w + 2}.2f}" for s in systems))
     art = [n for n in names if n.startswith("artoo")]
     gg = [n for n in names if n.startswith("ggwave")]
