@@ -161,7 +161,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n", type=int, default=100, help="messages per row (default 100)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--conditions", default=DEFAULT_CONDITIONS,
-                    help=f"comma-separated streams.py conditions (real_0dB: every recording); default {DEFAULT_CONDITIONS}")
+                    help="comma-separated streams.py conditions (real_0dB: every recording); default "
+                    + DEFAULT_CONDITIONS.replace("%", "%%"))
     ap.add_argument("--profiles", default="normal,robust", help="Artoo profiles ('' for none)")
     ap.add_argument("--protocols", default="normal,fast,fastest", help="GGWave protocols ('' for none)")
     ap.add_argument("--models", default=None, help="Artoo models directory (default: the shipped models)")
