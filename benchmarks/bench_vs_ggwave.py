@@ -2,7 +2,8 @@
 GGWave delivers, and where does it deliver when GGWave does not?
 
     python benchmarks/bench_vs_ggwave.py [--n 100] [--seed 0] [--conditions LIST]
-        [--profiles normal,robust] [--protocols normal,fast,fastest] [--json FILE]
+        [--profiles normal,robust] [--protocols normal,fast,fastest] [--json FILE] [--plot PNG]
+    python benchmarks/bench_vs_ggwave.py --load A.json B.json --plot docs/plots/vs_ggwave.png
 
 Every system gets the same messages (benchmarks/streams.py: half held-out
 corpus messages, half uniformly random payloads), strung into one stream per
@@ -156,6 +157,72 @@ def format_report(res: dict) -> str:
     return "\n".join(lines)
 
 
+def merge(parts: list[dict]) -> dict:
+    """Several runs of the same systems (e.g. the default rows, then
+    real_0dB) as one result, rows in order; a condition run twice keeps its
+    last run."""
+    out = dict(parts[0], conditions=[], describe={}, systems=[])
+    by: dict[str, dict] = {}
+    for res in parts:
+        out["describe"].update(res["describe"])
+        for c in res["conditions"]:
+            if c not in out["conditions"]:
+                out["conditions"].append(c)
+        for s in res["systems"]:
+            d = by.setdefault(s["system"], dict(s, rows={}))
+            d["rows"].update({r["condition"]: r for r in s["rows"]})
+    for d in by.values():
+        out["systems"].append(dict(d, rows=[d["rows"][c] for c in out["conditions"] if c in d["rows"]]))
+    return out
+
+
+def plot(res: dict, path: Path) -> None:
+    """Grouped bars: exact-match delivery per row and system, the number of
+    messages wrongly reported valid above each bar that has any; the
+    recordings of real_<snr>dB pooled into one group."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    systems = res["systems"]
+    real = [c for c in res["conditions"] if c.startswith("real_")]
+    groups = [c for c in res["conditions"] if c not in real] + (["real noise, pooled"] if real else [])
+
+    def cell(s: dict, g: str) -> tuple[float, int]:
+        rows = {r["condition"]: r for r in s["rows"]}
+        rs = [rows[c] for c in real] if g == "real noise, pooled" else [rows[g]]
+        return 100 * sum(r["em"] for r in rs) / sum(r["n"] for r in rs), sum(r["wrong_valid"] for r in rs)
+
+    fig, ax = plt.subplots(figsize=(max(8.0, 1.1 * len(groups) + 2), 4.2))
+    width = 0.8 / len(systems)
+    x = np.arange(len(groups))
+    seen = {True: 0, False: 0}      # shade within each family: Artoo blues, GGWave oranges
+    for k, s in enumerate(systems):
+        vals = [cell(s, g) for g in groups]
+        artoo = s["system"].startswith("artoo")
+        shade = 0.45 + 0.2 * seen[artoo]
+        seen[artoo] += 1
+        bars = ax.bar(x + (k - (len(systems) - 1) / 2) * width, [v for v, _ in vals], width,
+                      label=f"{s['system']} ({s['symbols_per_s']:.1f} sym/s)",
+                      color=plt.get_cmap("Blues" if artoo else "Oranges")(shade),
+                      edgecolor="black" if artoo else "none", linewidth=0.5)
+        for b, (_, wrong) in zip(bars, vals):
+            if wrong:
+                ax.annotate(f"{wrong}✗", (b.get_x() + b.get_width() / 2, b.get_height()),
+                            ha="center", va="bottom", fontsize=6, color="tab:red")
+    ax.set_xticks(x, [g.replace("_", " ") for g in groups], rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel("exact-match delivery (%)")
+    ax.set_ylim(0, 110)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=7, ncol=min(5, len(systems)), loc="upper center", bbox_to_anchor=(0.5, 1.16))
+    ax.set_title(f"Same streams, {res['n']} messages a row; red: messages wrongly reported valid", fontsize=9, pad=28)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="bench_vs_ggwave", description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=100, help="messages per row (default 100)")
@@ -167,7 +234,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--protocols", default="normal,fast,fastest", help="GGWave protocols ('' for none)")
     ap.add_argument("--models", default=None, help="Artoo models directory (default: the shipped models)")
     ap.add_argument("--json", metavar="FILE", help="also write the full results as JSON")
+    ap.add_argument("--plot", metavar="PNG", help="also draw the rows as grouped bars")
+    ap.add_argument("--load", metavar="JSON", nargs="+",
+                    help="report (and --plot) saved --json results instead of running; several are merged")
     a = ap.parse_args(argv)
+    if a.load:
+        try:
+            res = merge([json.loads(Path(f).read_text()) for f in a.load])
+        except (OSError, ValueError, KeyError) as e:
+            ap.error(f"--load: {e}")
+        print(format_report(res))
+        if a.plot:
+            plot(res, Path(a.plot))
+        return 0
     split = lambda s: [x.strip() for x in s.split(",") if x.strip()]  # noqa: E731
     profs, protos = split(a.profiles), split(a.protocols)
     for p in profs:
@@ -188,6 +267,8 @@ def main(argv: list[str] | None = None) -> int:
     print(format_report(res))
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1))
+    if a.plot:
+        plot(res, Path(a.plot))
     return 0
 
 

@@ -124,3 +124,26 @@ def test_bench_vs_ggwave_scores_ggwave_on_the_stream_it_was_sent():
     # at -25 dB it loses messages, and what it outputs is scored, not assumed right
     r = B.ggwave_condition(GGWaveLink("fastest"), payloads, S.Condition("m25", snr_db=-25.0), seed=3)
     assert r["em"] < 4
+
+
+def test_bench_vs_ggwave_merges_runs_and_draws(tmp_path):
+    pytest.importorskip("matplotlib")
+    from benchmarks import bench_vs_ggwave as B
+
+    def row(c, em, wrong=0):
+        return dict(condition=c, n=10, em=em, em_rate=em / 10, wrong_valid=wrong)
+
+    a = dict(n=10, seed=0, symbols=50, conditions=["clean", "real_0dB:x"], describe={"clean": "", "real_0dB:x": ""},
+             systems=[dict(system="artoo-normal", symbols_per_s=6.0, rows=[row("clean", 10), row("real_0dB:x", 7)]),
+                      dict(system="ggwave-normal", symbols_per_s=7.0, rows=[row("clean", 9, 1), row("real_0dB:x", 10)])])
+    b = dict(a, conditions=["real_0dB:y"], describe={"real_0dB:y": ""},
+             systems=[dict(system="artoo-normal", symbols_per_s=6.0, rows=[row("real_0dB:y", 5)]),
+                      dict(system="ggwave-normal", symbols_per_s=7.0, rows=[row("real_0dB:y", 10, 2)])])
+    m = B.merge([a, b])
+    assert m["conditions"] == ["clean", "real_0dB:x", "real_0dB:y"]
+    assert [r["em"] for r in m["systems"][0]["rows"]] == [10, 7, 5]
+    text = B.format_report(m)
+    assert "all 2 recordings" in text and "ggwave-normal 3" in text      # pooled row, wrong-valid total
+    assert "artoo-normal delivers less than the best GGWave protocol on: real_0dB:x (70 vs 100)" in text
+    B.plot(m, tmp_path / "p.png")
+    assert (tmp_path / "p.png").stat().st_size > 10_000
