@@ -22,7 +22,7 @@ fastest    2           GGWAVE_PROTOCOL_AUDIBLE_FASTEST
 from __future__ import annotations
 
 from math import gcd
-from typing import Optional, Union
+from typing import Iterator, Optional, Union
 
 import numpy as np
 from .common import SAMPLE_RATE
@@ -101,10 +101,12 @@ class GGWaveLink:
         return np.clip(wav16, -1.0, 1.0)
 
     # -- RX -------------------------------------------------------------
-    def receive(self, wav16k: np.ndarray) -> Optional[str]:
+    def _decoded(self, wav16k: np.ndarray) -> Iterator[tuple[float, str]]:
+        """(time in s of the end of the 48 kHz frame that completed it, text)
+        for every payload one decoder instance finds in ``wav16k``."""
         x = np.asarray(wav16k, dtype=np.float32).reshape(-1)
         if x.size == 0:
-            return None
+            return
         x = np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
         wav48 = _resample_poly(x, _UP, _DOWN).astype(np.float32)
         # Trailing silence lets the decoder see the end marker and finish
@@ -118,30 +120,20 @@ class GGWaveLink:
         try:
             for k in range(0, n, self._frame):
                 res = self._gg.decode(inst, wav48[k : k + self._frame].tobytes())
-                if res:  # first successfully decoded payload wins
-                    return bytes(res).decode("utf-8", errors="replace")
+                if res:
+                    yield (k + self._frame) / GGWAVE_RATE, bytes(res).decode("utf-8", errors="replace")
         finally:
             self._gg.free(inst)
-        return None
+
+    def receive(self, wav16k: np.ndarray) -> Optional[str]:
+        """The first payload decoded in ``wav16k`` (one message's audio), or None."""
+        return next((text for _, text in self._decoded(wav16k)), None)
 
     def receive_stream(self, wav16k: np.ndarray) -> list[tuple[float, str]]:
         """Every payload one decoder instance finds in a long 16 kHz stream,
         as a robot listening all the time would: (stream time in s of the end
         of the frame that completed it, text)."""
-        x = np.nan_to_num(np.asarray(wav16k, dtype=np.float32).reshape(-1), nan=0.0, posinf=0.0, neginf=0.0)
-        wav48 = np.clip(_resample_poly(x, _UP, _DOWN).astype(np.float32), -1.0, 1.0)
-        pad = (-len(wav48)) % self._frame + 8 * self._frame   # whole frames, then room for the end marker
-        wav48 = np.concatenate([wav48, np.zeros(pad, np.float32)])
-        out: list[tuple[float, str]] = []
-        inst = self._gg.init()
-        try:
-            for k in range(0, len(wav48), self._frame):
-                res = self._gg.decode(inst, wav48[k : k + self._frame].tobytes())
-                if res:
-                    out.append(((k + self._frame) / GGWAVE_RATE, bytes(res).decode("utf-8", errors="replace")))
-        finally:
-            self._gg.free(inst)
-        return out
+        return list(self._decoded(wav16k))
 
     def chars_per_second(self, text: str) -> float:
         return len(text) / (len(self.transmit(text)) / SAMPLE_RATE)
