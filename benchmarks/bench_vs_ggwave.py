@@ -120,6 +120,13 @@ def run(n: int, seed: int, conditions: list[str], artoo_profiles: list[str], pro
                 describe={c.name: c.describe() for c in conds}, systems=systems)
 
 
+def pooled(rows: dict[str, dict], conditions: Sequence[str]) -> tuple[float, int]:
+    """(exact-match rate, wrong valid) of several rows of one system taken
+    as one (e.g. every recording of real_<snr>dB)."""
+    rs = [rows[c] for c in conditions]
+    return sum(r["em"] for r in rs) / sum(r["n"] for r in rs), sum(r["wrong_valid"] for r in rs)
+
+
 def format_report(res: dict) -> str:
     systems = res["systems"]
     names = [s["system"] for s in systems]
@@ -128,6 +135,7 @@ def format_report(res: dict) -> str:
              f"payloads), seed {res['seed']}; exact-match delivery, wrong valid in brackets",
              f"{'condition':<28}" + "".join(f"{n:>{w + 2}}" for n in names)]
     by = {s["system"]: {r["condition"]: r for r in s["rows"]} for s in systems}
+
     def cell(em: float, wrong: int) -> str:
         return f"{100 * em:>{w - 4}.0f}% ({wrong:>2})"
 
@@ -140,9 +148,8 @@ def format_report(res: dict) -> str:
                                                            for r in cells))
     real = [c for c in res["conditions"] if c.startswith("real_")]
     if len(real) > 1:   # every recording of real_<snr>dB, pooled
-        pooled = [(sum(by[n][c]["em"] for c in real) / sum(by[n][c]["n"] for c in real),
-                   sum(by[n][c]["wrong_valid"] for c in real)) for n in names]
-        lines.append(f"{'all ' + str(len(real)) + ' recordings':<28}" + "".join(cell(*p) for p in pooled))
+        lines.append(f"{'all ' + str(len(real)) + ' recordings':<28}"
+                     + "".join(cell(*pooled(by[n], real)) for n in names))
     lines.append(f"{'symbols/s, all air time':<28}" + "".join(f"{s['symbols_per_s']:>{w + 2}.2f}" for s in systems))
     art = [n for n in names if n.startswith("artoo")]
     gg = [n for n in names if n.startswith("ggwave")]
@@ -191,9 +198,8 @@ def plot(res: dict, path: Path) -> None:
     groups = [c for c in res["conditions"] if c not in real] + (["real noise, pooled"] if real else [])
 
     def cell(s: dict, g: str) -> tuple[float, int]:
-        rows = {r["condition"]: r for r in s["rows"]}
-        rs = [rows[c] for c in real] if g == "real noise, pooled" else [rows[g]]
-        return 100 * sum(r["em"] for r in rs) / sum(r["n"] for r in rs), sum(r["wrong_valid"] for r in rs)
+        rate, wrong = pooled({r["condition"]: r for r in s["rows"]}, real if g == "real noise, pooled" else [g])
+        return 100 * rate, wrong
 
     fig, ax = plt.subplots(figsize=(max(8.0, 1.1 * len(groups) + 2), 4.2))
     width = 0.8 / len(systems)
