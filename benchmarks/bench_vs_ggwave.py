@@ -90,32 +90,30 @@ def run(n: int, seed: int, conditions: list[str], artoo_profiles: list[str], pro
     n_sym = sum(map(len, payloads))
     conds = S.resolve_conditions(conditions)
     systems: list[dict] = []
-    bundle = S.load_bundle(models_dir) if artoo_profiles else None
-    for name in artoo_profiles:
-        tx = Transmitter(bundle=bundle, profile=name, seq_store=SeqStore(persist=False, start=0))
-        secs = sum(R.artoo_seconds(tx, p) for p in payloads)
-        synth = S.Synth(tx)
+
+    def system(label: str, secs: float, run_one: Any) -> None:
+        """Every condition through ``run_one(cond)``, logged, as one system."""
         rows = []
         for cond in conds:
             t0 = time.perf_counter()
-            rows.append(S.run_condition(bundle, synth, payloads, cond, seed))
+            rows.append(run_one(cond))
             if log:
-                log(f"  artoo-{name} {cond.name}: EM {rows[-1]['em_rate']:.1%}, "
+                log(f"  {label} {cond.name}: EM {rows[-1]['em_rate']:.1%}, "
                     f"wrong valid {rows[-1]['wrong_valid']}, {time.perf_counter() - t0:.0f} s")
-        systems.append(dict(system=f"artoo-{name}", air_s=secs, symbols_per_s=n_sym / secs, rows=rows))
+        systems.append(dict(system=label, air_s=secs, symbols_per_s=n_sym / secs, rows=rows))
+
+    bundle = S.load_bundle(models_dir) if artoo_profiles else None
+    for name in artoo_profiles:
+        tx = Transmitter(bundle=bundle, profile=name, seq_store=SeqStore(persist=False, start=0))
+        synth = S.Synth(tx)
+        system(f"artoo-{name}", sum(R.artoo_seconds(tx, p) for p in payloads),
+               lambda cond, synth=synth: S.run_condition(bundle, synth, payloads, cond, seed))
     if protocols and not ggwave_available():
         raise SystemExit("bench_vs_ggwave: ggwave is not installed (pip install ggwave scipy)")
     for proto in protocols:
         link = GGWaveLink(proto)
-        secs = sum(len(link.transmit(R.ggwave_text(p))) for p in payloads) / AUDIO.sample_rate
-        rows = []
-        for cond in conds:
-            t0 = time.perf_counter()
-            rows.append(ggwave_condition(link, payloads, cond, seed))
-            if log:
-                log(f"  ggwave-{proto} {cond.name}: EM {rows[-1]['em_rate']:.1%}, "
-                    f"wrong valid {rows[-1]['wrong_valid']}, {time.perf_counter() - t0:.0f} s")
-        systems.append(dict(system=f"ggwave-{proto}", air_s=secs, symbols_per_s=n_sym / secs, rows=rows))
+        system(f"ggwave-{proto}", sum(len(link.transmit(R.ggwave_text(p))) for p in payloads) / AUDIO.sample_rate,
+               lambda cond, link=link: ggwave_condition(link, payloads, cond, seed))
     return dict(n=n, seed=seed, symbols=n_sym, conditions=[c.name for c in conds],
                 describe={c.name: c.describe() for c in conds}, systems=systems)
 
