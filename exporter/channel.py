@@ -28,6 +28,10 @@ NOISE_KINDS = ("white", "pink", "brown")
 # Synthetic non-stationary textures (the receiver fine-tune's harsher channel):
 # stand-ins for the crowds, keyboards, engines and machinery a robot hears.
 TEXTURE_KINDS = ("babble", "clicks", "hum", "bursts", "whine")
+# Textures of sample_busy_channel only (kept out of TEXTURE_KINDS so that the
+# other channels draw exactly as before): "crowd" is many talkers, applause
+# and shouting swells together, the loudest sound in a cafe or a hall.
+BUSY_KINDS = ("crowd",)
 
 
 def _bandpass(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -69,6 +73,14 @@ def texture_noise(n: int, kind: str, rng: np.random.Generator) -> np.ndarray:
         seg = int(rng.uniform(0.1, 0.8) * SR)
         gates = rng.uniform(0.05, 1.0, size=n // max(seg, 1) + 1)
         x = x * np.repeat(gates, seg)[:n]
+    elif kind == "crowd":     # many talkers + applause + swells (cheering, a busy hall)
+        talkers = sum(_bandpass(rng.standard_normal(n), 150, 5000) * _envelope(n, rng.uniform(2, 10), rng) ** 2
+                      for _ in range(int(rng.integers(8, 25))))
+        talkers = talkers / np.sqrt(np.mean(talkers**2) + 1e-12)
+        claps = texture_noise(n, "clicks", rng)
+        swell = _envelope(n, rng.uniform(0.2, 1.5), rng, depth=rng.uniform(0.3, 0.9))
+        mix = rng.dirichlet([2.0, 1.0, 1.0])
+        x = swell * (mix[0] * talkers + mix[1] * claps + mix[2] * colored_noise(n, "pink", rng))
     elif kind == "whine":     # motors, alarms: a few drifting tones over hiss
         x = 0.3 * colored_noise(n, "white", rng)
         for _ in range(int(rng.integers(1, 4))):
@@ -83,7 +95,7 @@ def texture_noise(n: int, kind: str, rng: np.random.Generator) -> np.ndarray:
 def colored_noise(n: int, kind: str, rng: np.random.Generator) -> np.ndarray:
     """Unit-power noise; pink is 1/f and brown 1/f^2 in power, shaped by FFT.
     ``kind`` may also be one of TEXTURE_KINDS (texture_noise)."""
-    if kind in TEXTURE_KINDS:
+    if kind in TEXTURE_KINDS or kind in BUSY_KINDS:
         return texture_noise(n, kind, rng)
     if kind == "mixed":
         x = sum(colored_noise(n, k, rng) for k in NOISE_KINDS)
@@ -294,6 +306,30 @@ def sample_harsh_channel(rng: np.random.Generator) -> ChannelParams:
     if rng.random() < 0.9:
         p.snr_db = float(rng.uniform(-3, 20))
         p.noise_kind = str(rng.choice(TEXTURE_KINDS)) if rng.random() < 0.6 else str(rng.choice(["white", "pink", "brown", "mixed"]))
+    return p
+
+
+# sample_busy_channel's noise: kind -> probability.
+BUSY_NOISE = {"crowd": 0.35, "babble": 0.25, "bursts": 0.15, "clicks": 0.1, "whine": 0.05, "mixed": 0.1}
+
+
+def sample_busy_channel(rng: np.random.Generator) -> ChannelParams:
+    """Busy places (cafes, halls, kitchens): loud non-stationary noise,
+    mostly crowds and talkers, at -8..6 dB, with a mild room (30 %), a small
+    speaker (50 %) and microphone EQ. The harsh channel's textures sit at
+    -3..20 dB and come with long rooms; a crowd at 0 dB is louder than the
+    message in its peaks. No measured data is used here."""
+    p = ChannelParams(gain_db=float(rng.uniform(-12, 6)), speaker=bool(rng.random() < 0.5))
+    if rng.random() < 0.5:
+        p.eq = [(float(np.exp(rng.uniform(np.log(150), np.log(5000)))), float(rng.uniform(-8, 8)),
+                 float(rng.uniform(0.5, 2.5))) for _ in range(int(rng.integers(1, 3)))]
+    if rng.random() < 0.3:
+        p.rt60, p.drr_db, p.room = float(rng.uniform(0.2, 0.8)), float(rng.uniform(0, 10)), True
+    if rng.random() < 0.3:
+        p.drift = float(rng.uniform(-0.02, 0.02))
+    kinds = list(BUSY_NOISE)
+    p.noise_kind = str(rng.choice(kinds, p=list(BUSY_NOISE.values())))
+    p.snr_db = float(rng.uniform(-12, -3)) if p.noise_kind == "mixed" else float(rng.uniform(-8, 6))
     return p
 
 

@@ -111,6 +111,8 @@ def draw_channel(rng: np.random.Generator, kind: str, rooms: list[np.ndarray] | 
         return ch.sample_harsh_channel(rng)
     if kind == "room":
         return ch.sample_room_channel(rng, rooms or [])
+    if kind == "busy":
+        return ch.sample_busy_channel(rng)
     if kind.startswith("rt60_"):
         return ch.ChannelParams(rt60=float(kind[5:-1]), drr_db=0.0, room=True, snr_db=15.0, noise_kind="mixed")
     raise ValueError(kind)
@@ -120,9 +122,9 @@ class Batches(torch.utils.data.IterableDataset):
     """Endless batches of (channel(cached audio) -> receiver mel, tokens)."""
 
     def __init__(self, cache: list, batch: int, seed: int, p_harsh: float,
-                 p_room: float = 0.0, rooms: list[np.ndarray] | None = None):
+                 p_room: float = 0.0, rooms: list[np.ndarray] | None = None, p_busy: float = 0.0):
         self.cache, self.batch, self.seed, self.p_harsh = cache, batch, seed, p_harsh
-        self.p_room, self.rooms = p_room, rooms or []
+        self.p_room, self.rooms, self.p_busy = p_room, rooms or [], p_busy
 
     def __iter__(self):
         torch.set_num_threads(1)
@@ -134,7 +136,8 @@ class Batches(torch.utils.data.IterableDataset):
             for i in pick:
                 seq, wav = self.cache[int(i)]
                 u = rng.random()
-                kind = "room" if u < self.p_room else "harsh" if u < self.p_room + self.p_harsh else "train"
+                kind = ("room" if u < self.p_room else "harsh" if u < self.p_room + self.p_harsh
+                        else "busy" if u < self.p_room + self.p_harsh + self.p_busy else "train")
                 mels.append(receive_window(wav, draw_channel(rng, kind, self.rooms), rng))
                 toks.append(np.array(seq, np.int64))
             mel, mel_len = pad_stack(mels)
@@ -144,15 +147,16 @@ class Batches(torch.utils.data.IterableDataset):
 
 def validation_set(cache: list, random_cache: list, doubled_cache: list, seed: int = 11,
                    rate_caches: dict | None = None,
-                   rooms: list[np.ndarray] | None = None) -> dict[str, list[tuple[list[int], np.ndarray]]]:
+                   rooms: list[np.ndarray] | None = None,
+                   busy: bool = False) -> dict[str, list[tuple[list[int], np.ndarray]]]:
     """Fixed channel draws: the same mels every validation. "random_ids" is the
     co-training channel on uniformly random payloads, "doubled" on
     doubled_payloads; ``rate_caches`` adds the
     RATE_CHANNELS sets (name -> cache spoken at that rate), ``rooms`` a
     "room" set (sample_room_channel over these responses, none of them
-    the training bank's)."""
+    the training bank's), ``busy`` a "busy" set (sample_busy_channel)."""
     out = {}
-    for kind in VAL_CHANNELS + (("room",) if rooms else ()):
+    for kind in VAL_CHANNELS + (("room",) if rooms else ()) + (("busy",) if busy else ()):
         rng = np.random.default_rng([seed, len(kind)])
         items = {"random_ids": random_cache, "doubled": doubled_cache}.get(kind, cache)
         out[kind] = [(seq, receive_window(wav, draw_channel(rng, kind, rooms), rng)) for seq, wav in items]
@@ -190,6 +194,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--p-room", type=float, default=0.0,
                    help="fraction of items from the room channel (channel.sample_room_channel: "
                         "image-source shoeboxes, small speaker, -10..15 dB); adds a 'room' validation set")
+    p.add_argument("--p-busy", type=float, default=0.0,
+                   help="fraction of items from the busy-place channel (channel.sample_busy_channel: "
+                        "crowds, talkers, bursts at -8..6 dB, mild rooms); adds a 'busy' validation set")
     p.add_argument("--rooms", type=int, default=300, help="image-source responses drawn once for --p-room")
     p.add_argument("--cache", type=int, default=2000, help="training messages whose audio is cached")
     p.add_argument("--random-frac", type=float, default=0.4,
@@ -234,9 +241,15 @@ class FineTune:
 
 
 def check_args(a: argparse.Namespace) -> int | None:
-    """Exit status 2 (with the reason on stderr) when the base checkpoint is missing; None if fine."""
+    """Exit status 2 (with the reason on stderr) when the base checkpoint is
+    missing or the channel fractions do not fit in 1; None if fine."""
     if not a.checkpoint.is_file():
         print(f"artoo-finetune-asr: checkpoint not found: {a.checkpoint}", file=sys.stderr)
+        return 2
+    fracs = (a.p_harsh, a.p_room, a.p_busy)
+    if min(fracs) < 0 or sum(fracs) > 1 + 1e-9:
+        print(f"artoo-finetune-asr: --p-harsh + --p-room + --p-busy must lie in [0, 1], got {sum(fracs):g}",
+              file=sys.stderr)
         return 2
     return None
 
@@ -318,7 +331,7 @@ def build_validation(a: argparse.Namespace, tts: TTS, corpus: dict, fpts: list[i
                      val_rooms: list[np.ndarray] | None) -> dict[str, list[tuple[list[int], np.ndarray]]]:
     """The fixed validation sets (validation_set): --val-size corpus, random and
     doubled messages, the fast/slow sets when --fpt names several rates, the
-    room set with --p-room."""
+    room set with --p-room, the busy set with --p-busy."""
     rates = {}
     if len(fpts) > 1:
         rates = {name: token_audio_cache(tts, corpus["val"][: a.val_size], a.seed + 3 + k, False, (f,))
@@ -326,13 +339,13 @@ def build_validation(a: argparse.Namespace, tts: TTS, corpus: dict, fpts: list[i
     return validation_set(token_audio_cache(tts, corpus["val"][: a.val_size], a.seed + 1, False),
                           token_audio_cache(tts, random_payloads(a.val_size, a.seed + 1000), a.seed + 2, False),
                           token_audio_cache(tts, doubled_payloads(a.val_size, a.seed + 1000), a.seed + 5, False),
-                          rate_caches=rates, rooms=val_rooms)
+                          rate_caches=rates, rooms=val_rooms, busy=a.p_busy > 0)
 
 
 def batch_stream(a: argparse.Namespace, cache: list, rooms: list[np.ndarray] | None, step: int) -> Iterator:
     """Endless training batches, inline (--workers 0) or from worker processes;
     seeded from seed + step, so a resumed run draws fresh ones."""
-    data = Batches(cache, a.batch_size, a.seed + step, a.p_harsh, a.p_room, rooms)
+    data = Batches(cache, a.batch_size, a.seed + step, a.p_harsh, a.p_room, rooms, a.p_busy)
     return iter(torch.utils.data.DataLoader(data, batch_size=None, num_workers=a.workers,
                                             persistent_workers=a.workers > 0) if a.workers else data)
 

@@ -173,6 +173,40 @@ def test_room_channel_uses_its_bank(tmp_path):
     assert "room" in val
 
 
+def test_busy_channel_is_loud_and_crowded(tmp_path):
+    """The busy-place channel draws mostly crowds and talkers at -8..6 dB
+    (coloured noise lower), its crowd texture is unit-power and bursty, the
+    other channels never draw it, and artoo-finetune-asr --p-busy adds a
+    'busy' validation set and refuses fractions over 1."""
+    from collections import Counter
+    from pathlib import Path
+
+    from exporter import channel as ch
+    from exporter.finetune_asr import main
+
+    rng = np.random.default_rng(2)
+    ps = [ch.sample_busy_channel(rng) for _ in range(1000)]
+    kinds = Counter(p.noise_kind for p in ps)
+    assert set(kinds) == set(ch.BUSY_NOISE) and kinds["crowd"] > kinds["babble"] > kinds["whine"]
+    texture = [p.snr_db for p in ps if p.noise_kind != "mixed"]
+    assert -8 <= min(texture) < -7 and 5 < max(texture) <= 6
+    assert max(p.snr_db for p in ps if p.noise_kind == "mixed") <= -3
+    assert sum(p.rt60 is not None for p in ps) == pytest.approx(300, abs=60)
+    x = ch.colored_noise(32_000, "crowd", rng)
+    assert x.dtype == np.float32 and np.mean(x.astype(np.float64) ** 2) == pytest.approx(1.0, rel=1e-3)
+    blocks = np.mean(x.reshape(20, -1).astype(np.float64) ** 2, axis=1)
+    assert blocks.max() / blocks.min() > 1.5
+    assert "crowd" not in ch.TEXTURE_KINDS
+    assert all(ch.sample_harsh_channel(rng).noise_kind != "crowd" for _ in range(300))
+    ckpt = str(Path(__file__).resolve().parents[1] / "models" / "artoo.pt")
+    args = ["--checkpoint", ckpt, "--steps", "1", "--batch-size", "2", "--cache", "4", "--val-size", "2",
+            "--val-every", "1", "--workers", "0", "--quiet", "--out", str(tmp_path), "--p-busy", "0.5"]
+    assert main(args) == 0
+    val = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()][-1]["val"]
+    assert "busy" in val
+    assert main(args[:-1] + ["0.8"]) == 2      # 0.5 harsh + 0.8 busy > 1
+
+
 def test_warm_started_room_cotraining_smoke(tmp_path):
     """--init takes both networks from a checkpoint; --p-room sends the waveform
     path through image-source rooms and adds the room validation row."""
