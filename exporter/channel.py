@@ -94,7 +94,7 @@ def texture_noise(n: int, kind: str, rng: np.random.Generator) -> np.ndarray:
 
 def colored_noise(n: int, kind: str, rng: np.random.Generator) -> np.ndarray:
     """Unit-power noise; pink is 1/f and brown 1/f^2 in power, shaped by FFT.
-    ``kind`` may also be one of TEXTURE_KINDS (texture_noise)."""
+    ``kind`` may also be one of TEXTURE_KINDS or BUSY_KINDS (texture_noise)."""
     if kind in TEXTURE_KINDS or kind in BUSY_KINDS:
         return texture_noise(n, kind, rng)
     if kind == "mixed":
@@ -270,13 +270,21 @@ class ChannelParams:
     speaker: bool = False          # small_speaker band first
 
 
+def random_eq(rng: np.random.Generator, gain_db: tuple[float, float] = (-8.0, 8.0),
+              max_bands: int = 2) -> list[tuple[float, float, float]]:
+    """1..max_bands peaking bands (f0 log-uniform 150-5000 Hz, gain in gain_db,
+    Q 0.5-2.5) for ChannelParams.eq: a loudspeaker's or microphone's colour."""
+    return [(float(np.exp(rng.uniform(np.log(150), np.log(5000)))), float(rng.uniform(*gain_db)),
+             float(rng.uniform(0.5, 2.5))) for _ in range(int(rng.integers(1, max_bands + 1)))]
+
+
 def sample_channel(rng: np.random.Generator, snr_range: tuple[float, float] = (-5.0, 30.0), p_clean: float = 0.05) -> ChannelParams:
     """The training distribution of the waveform channel."""
     if rng.random() < p_clean:
         return ChannelParams()
     p = ChannelParams(gain_db=float(rng.uniform(-12, 6)))
     if rng.random() < 0.5:
-        p.eq = [(float(np.exp(rng.uniform(np.log(150), np.log(5000)))), float(rng.uniform(-8, 8)), float(rng.uniform(0.5, 2.5))) for _ in range(int(rng.integers(1, 3)))]
+        p.eq = random_eq(rng)
     if rng.random() < 0.3:
         p.clip = ("hard", float(rng.uniform(0.2, 0.8))) if rng.random() < 0.6 else ("soft", float(rng.uniform(1.5, 6.0)))
     if rng.random() < 0.4:
@@ -295,7 +303,7 @@ def sample_harsh_channel(rng: np.random.Generator) -> ChannelParams:
     noise textures, small-speaker EQ. No measured data is used here."""
     p = ChannelParams(gain_db=float(rng.uniform(-12, 6)))
     if rng.random() < 0.6:
-        p.eq = [(float(np.exp(rng.uniform(np.log(150), np.log(5000)))), float(rng.uniform(-10, 8)), float(rng.uniform(0.5, 2.5))) for _ in range(int(rng.integers(1, 4)))]
+        p.eq = random_eq(rng, gain_db=(-10.0, 8.0), max_bands=3)
     if rng.random() < 0.25:
         p.clip = ("hard", float(rng.uniform(0.2, 0.8))) if rng.random() < 0.6 else ("soft", float(rng.uniform(1.5, 6.0)))
     if rng.random() < 0.8:
@@ -321,8 +329,7 @@ def sample_busy_channel(rng: np.random.Generator) -> ChannelParams:
     message in its peaks. No measured data is used here."""
     p = ChannelParams(gain_db=float(rng.uniform(-12, 6)), speaker=bool(rng.random() < 0.5))
     if rng.random() < 0.5:
-        p.eq = [(float(np.exp(rng.uniform(np.log(150), np.log(5000)))), float(rng.uniform(-8, 8)),
-                 float(rng.uniform(0.5, 2.5))) for _ in range(int(rng.integers(1, 3)))]
+        p.eq = random_eq(rng)
     if rng.random() < 0.3:
         p.rt60, p.drr_db, p.room = float(rng.uniform(0.2, 0.8)), float(rng.uniform(0, 10)), True
     if rng.random() < 0.3:
@@ -371,8 +378,7 @@ def sample_room_channel(rng: np.random.Generator, bank: list[np.ndarray]) -> Cha
     rows). No measured data is used here."""
     p = ChannelParams(gain_db=float(rng.uniform(-12, 6)), speaker=bool(rng.random() < 0.7))
     if rng.random() < 0.5:
-        p.eq = [(float(np.exp(rng.uniform(np.log(150), np.log(5000)))), float(rng.uniform(-8, 8)),
-                 float(rng.uniform(0.5, 2.5))) for _ in range(int(rng.integers(1, 3)))]
+        p.eq = random_eq(rng)
     if bank and rng.random() < 0.9:
         p.rir = bank[int(rng.integers(len(bank)))]
     if rng.random() < 0.4:
