@@ -65,7 +65,8 @@ divides that by about 128 / n. The receiver's whole schedule per detection
 to 3 final windows, 3 combined ones (a failed copy averaged with each of
 the two newest earlier failed ones, and with both) and 1 second opinion (the
 first final window with the other late-tail choice), plus every shorter
-codeword prefix of each) sums to 8.4e-7 wrong-valid segments per detection, under the
+codeword prefix of each, and last the words of length m +- 2 short of the
+full radius) sums to 9.4e-7 wrong-valid segments per detection, under the
 1e-6 target, before the structural
 checks (header digit ranges: 1/8; speakable parity; dest filter) that reject
 most of the remaining words. A segmented message additionally needs its
@@ -135,6 +136,12 @@ EARLY_ATTEMPTS = 8
 FINAL_WINDOWS = 3
 LENGTH_OFFSETS = (0, -1, 1)
 LENGTH_CANDIDATES = 3     # words per length m +- 1 (receiver._length_candidates)
+# Two tokens lost or gained together (a tripled token read once; the last two
+# symbols swallowed by the tail): lengths m +- 2, tried after everything else,
+# two words each, never at the full radius (wide_erasure_steps): 1.0e-7 of
+# the false-accept budget.
+WIDE_OFFSETS = (-2, 2)
+WIDE_CANDIDATES = 2       # words per length m +- 2
 COMBINE_WINDOWS = 2       # earlier failed detections a failed one is combined with (receiver._combine)
 COMBINED_READS = 3        # ... each alone, then both together: full-schedule reads per failed detection
 SECOND_OPINIONS = 1       # full-schedule reads of a failed final window with the other late-tail choice (receiver._second_opinion)
@@ -190,6 +197,15 @@ def erasure_steps(c: int) -> list[int]:
     return list(dict.fromkeys([*range(c, -1, -2), 0]))
 
 
+def wide_erasure_steps(c: int) -> list[int]:
+    """Erasure counts for the m +- 2 words: :func:`erasure_steps` without the
+    full radius c, whose acceptance of a random word (128^-CHECK_SYMBOLS) is
+    the largest term of the budget. Two of the erasures are the fillers of a
+    word that lost two tokens, so at least one error can still be corrected
+    beside them whenever c >= 4."""
+    return erasure_steps(c)[1:]
+
+
 def max_payload(level: int, *, segmented: bool = False, last: bool = True,
                 auth: bool = False, max_tokens: int = MAX_SEGMENT_TOKENS) -> int:
     """Payload tokens that fit in one segment of this kind, ``max_tokens``
@@ -239,6 +255,11 @@ def false_accept_bound(levels: Sequence[int] = LEVELS) -> float:
         total += (FINAL_WINDOWS + COMBINED_READS + SECOND_OPINIONS) * words * worst_final
         # open-ended spans: every shorter codeword length, greedy (receiver._decode_span)
         total += (FINAL_WINDOWS + COMBINED_READS + SECOND_OPINIONS) * len(DATA_LENGTH[lv]) * worst_early
+        worst_wide = max(sum(ball_fraction(n, parity_symbols(lv, d), correction_symbols(lv, d), e)
+                             for e in wide_erasure_steps(correction_symbols(lv, d)))
+                         for n, d in DATA_LENGTH[lv].items())
+        total += (FINAL_WINDOWS + COMBINED_READS + SECOND_OPINIONS) * len(WIDE_OFFSETS) * \
+            WIDE_CANDIDATES * worst_wide
     return total
 
 

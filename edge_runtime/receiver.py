@@ -247,26 +247,47 @@ def _coherent_mean(olds: list[np.ndarray], cur: np.ndarray, max_lag: int = ALIGN
 
 def _length_candidates(lp: np.ndarray, body: list[int], marg: np.ndarray, peak: np.ndarray,
                        f0: int, f1: int, n: int) -> list[tuple[list[int], np.ndarray, bool]]:
-    """Words of length n = m +- 1 from a greedy body of m tokens, as (word,
-    margins, is_greedy). Chips are evenly spaced in time, so a lost token
-    leaves the widest gap between token peaks and an extra one sits in the
-    narrowest: the framing.LENGTH_CANDIDATES - 1 most likely places get an
-    erased filler (lost) or lose their less certain token (extra); the last
-    candidate is the length-constrained CTC path (align.constrained_path)."""
+    """Words of length n = m +- 1 or m +- 2 from a greedy body of m tokens, as
+    (word, margins, is_greedy). Chips are evenly spaced in time, so a lost
+    token leaves the widest gap between token peaks and an extra one sits in
+    the narrowest. For m +- 1 the framing.LENGTH_CANDIDATES - 1 most likely
+    places get an erased filler (lost) or lose their less certain token
+    (extra). For m +- 2 (framing.WIDE_CANDIDATES - 1 = one word): both
+    fillers go into the widest gap (a tripled token read once, or the last
+    two swallowed by the tail), or the two narrowest gaps each lose a token.
+    The last candidate is always the length-constrained CTC path
+    (align.constrained_path)."""
     m = len(body)
     out: list[tuple[list[int], np.ndarray, bool]] = []
     k = framing.LENGTH_CANDIDATES - 1
+    fill = framing.SPEAKABLE[0]
+
+    def insert(gaps: list[int]) -> tuple[list[int], np.ndarray, bool]:
+        word, wm = list(body), list(marg)
+        for g in sorted(gaps, reverse=True):     # the filler goes before body[g]
+            word.insert(g, fill)
+            wm.insert(g, -np.inf)
+        return word, np.asarray(wm, np.float32), False
+
+    def drop(pairs: list[int]) -> tuple[list[int], np.ndarray, bool]:
+        gone = {g if marg[g] <= marg[g + 1] else g + 1 for g in pairs}
+        keep = [i for i in range(m) if i not in gone]
+        return [body[i] for i in keep], marg[keep], False
+
     if m >= 1 and n == m + 1:
-        edges = np.concatenate(([f0 - 1], peak, [f1]))
-        for g in np.argsort(-np.diff(edges), kind="stable")[:k]:
-            g = int(g)                           # the filler goes before body[g]
-            out.append((body[:g] + [framing.SPEAKABLE[0]] + body[g:],
-                        np.concatenate((marg[:g], [-np.inf], marg[g:])), False))
+        wide = np.argsort(-np.diff(np.concatenate(([f0 - 1], peak, [f1]))), kind="stable")
+        out += [insert([int(g)]) for g in wide[:k]]
     elif m >= 2 and n == m - 1:
-        for g in np.argsort(np.diff(peak), kind="stable")[:k]:
-            g = int(g)
-            drop = g if marg[g] <= marg[g + 1] else g + 1
-            out.append((body[:drop] + body[drop + 1:], np.delete(marg, drop), False))
+        out += [drop([int(g)]) for g in np.argsort(np.diff(peak), kind="stable")[:k]]
+    elif m >= 2 and n == m + 2:
+        wide = np.argsort(-np.diff(np.concatenate(([f0 - 1], peak, [f1]))), kind="stable")
+        out.append(insert([int(wide[0])] * 2))
+    elif m >= 4 and n == m - 2:
+        narrow = np.argsort(np.diff(peak), kind="stable")
+        pairs = [int(narrow[0])]
+        pairs += [int(g) for g in narrow[1:] if abs(int(g) - pairs[0]) > 1][:1]
+        if len(pairs) == 2:
+            out.append(drop(pairs))
     al = align.constrained_path(lp[f0:f1], n, allowed=_SPEAKABLE_MASK) if f1 > f0 else None
     if al is not None:
         out.append((list(al.tokens), np.asarray(al.margin, np.float32), False))
@@ -947,9 +968,10 @@ class Receiver:
         """Candidate words for one span, in order (all counted by
         framing.false_accept_bound): the greedy body at every level; then, if
         ``full``, for every level the greedy body and the words of length
-        m - 1 and m + 1 of :func:`_length_candidates`, each with c, c - 1,
-        c - 2, ... erasures of the least certain symbols
-        (framing.erasure_steps)."""
+        m - 1 and m + 1 of :func:`_length_candidates`, each with c, c - 2,
+        ... erasures of the least certain symbols (framing.erasure_steps);
+        then every shorter codeword prefix; last the words of length m - 2
+        and m + 2, short of the full radius (framing.wide_erasure_steps)."""
         memo = {} if memo is None else memo
 
         def decode(word: list[int], lv: int, era: tuple[int, ...] = ()) -> framing.Segment | None:
@@ -994,6 +1016,23 @@ class Receiver:
                 seg = decode(body[:n], lv)
                 if seg is not None:
                     return seg
+        # Two tokens lost or gained: last, so that every word above is read
+        # as before, and short of the full radius (framing.wide_erasure_steps).
+        # Both misses of 1000 clean random payloads on models/loud decode
+        # this way (a tripled <ACK> read once; the last two symbols dropped).
+        for lv in self.levels:
+            for n in (m + k for k in framing.WIDE_OFFSETS):
+                d = framing.DATA_LENGTH[lv].get(n)
+                if d is None:
+                    continue
+                if n not in words:
+                    words[n] = _length_candidates(lp, body, marg, peak, f0, f1, n)
+                for word, wm, _ in words[n]:
+                    order = np.argsort(wm, kind="stable")
+                    for e in framing.wide_erasure_steps(framing.correction_symbols(lv, d)):
+                        seg = decode(word, lv, tuple(sorted(order[:e].tolist())))
+                        if seg is not None:
+                            return seg
         return None
 
     def _snr_db(self, p: _Pending, end: int) -> float | None:

@@ -9,6 +9,7 @@ import pytest
 
 from edge_runtime import framing, rs, vocab
 from edge_runtime.auth import Key
+from edge_runtime.vocab import BLANK, VOCAB_SIZE
 from edge_runtime.framing import (
     BROADCAST,
     DATA_LENGTH,
@@ -297,3 +298,54 @@ def test_a_different_payload_under_a_recent_key_is_a_new_message():
     assert r.add(parse_segment(a), 0.0).ids == vocab.encode("<LEFT>")
     assert r.add(parse_segment(b), 1.0).ids == vocab.encode("<RIGHT>")
     assert r.add(parse_segment(b), 2.0) is None
+
+
+def _span_logposteriors(word: list[int], lost: set[int], extra: dict[int, int], seed: int = 0):
+    """Frame log-posteriors of a span that reads ``word`` two frames a token,
+    except the positions in ``lost`` (blank wins, the token is the runner-up
+    at its first frame, as with the ASR) and with ``extra[i]`` read right
+    after position i (one frame, an insertion). Returns (lp, greedy body,
+    peak frame of each body token)."""
+    rng = np.random.default_rng(seed)
+    rows, body, peak = [], [], []
+    for i, tok in enumerate(word):
+        for t in ([tok, BLANK] if i not in lost else [-tok, BLANK]) + ([extra[i]] if i in extra else []):
+            row = np.full(VOCAB_SIZE, -12.0)
+            if t < 0:                          # lost: blank over the token
+                row[BLANK], row[-t] = 0.0, -1.0
+                rows.append(row)
+                continue
+            row[t] = 0.0
+            if t != BLANK:
+                row[rng.choice(framing.SPEAKABLE)] = -rng.uniform(2.0, 8.0)   # a runner-up
+                body.append(t)
+                peak.append(len(rows))
+            rows.append(row)
+    lp = np.asarray(rows, np.float32)
+    lp = lp - np.log(np.exp(lp).sum(1, keepdims=True))
+    return lp, body, np.asarray(peak)
+
+
+@pytest.mark.parametrize("lost, extra", [({4, 5}, {}), ({-2, -1}, {}), ({9, 20}, {}), ({8, 9, 10}, {}),
+                                         (set(), {6: 90, 17: 91})])
+def test_two_lost_or_extra_tokens_are_recovered_and_three_are_not(monkeypatch, lost, extra):
+    """A tripled token read once, the last two symbols swallowed, or two
+    spurious tokens: the m +- 2 words of the receiver's final schedule
+    recover the segment, which the m +- 1 schedule alone cannot; three lost
+    tokens stay lost."""
+    from edge_runtime.receiver import Receiver
+
+    ids = vocab.encode("<ACK><ACK><ACK> dock 7b, bay 12 ok")
+    segs = framing.frame_message(ids, 3, sender=5).segments
+    assert len(segs) == 1
+    word = segs[0][1:-1]                  # header 0..2, the tripled <ACK> 3..5
+    lost = {i % len(word) for i in lost}
+    lp, body, peak = _span_logposteriors(word, lost, extra)
+    rx = Receiver(bundle=object())
+    got = rx._decode_span(lp, body, peak, 0, lp.shape[0], True)
+    if len(lost) == 3:
+        assert got is None
+        return
+    assert got is not None and list(got.payload) == ids and got.sender == 5
+    monkeypatch.setattr(framing, "WIDE_OFFSETS", ())
+    assert rx._decode_span(lp, body, peak, 0, lp.shape[0], True) is None
