@@ -1018,8 +1018,9 @@ class Receiver:
                     return seg
         # Two tokens lost or gained: last, so that every word above is read
         # as before, and short of the full radius (framing.wide_erasure_steps).
-        # Both misses of 1000 clean random payloads on models/loud decode
-        # this way (a tripled <ACK> read once; the last two symbols dropped).
+        # Both misses of the shipped receiver on 1000 clean random payloads
+        # (random_payloads.py, seed 5) decode this way: a tripled <ACK> read
+        # once, and the last two symbols dropped.
         for lv in self.levels:
             for n in (m + k for k in framing.WIDE_OFFSETS):
                 d = framing.DATA_LENGTH[lv].get(n)
