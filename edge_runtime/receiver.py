@@ -46,7 +46,7 @@ import logging
 import math
 from collections import OrderedDict, deque
 from dataclasses import asdict, dataclass, field
-from typing import Any, Iterable, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -989,22 +989,29 @@ class Receiver:
             return None
         marg = _margins(lp, peak, body)
         words: dict[int, list[tuple[list[int], np.ndarray, bool]]] = {m: [(body, marg, True)]}
-        for lv in self.levels:
-            for n in (m + k for k in framing.LENGTH_OFFSETS):
-                d = framing.DATA_LENGTH[lv].get(n)
-                if d is None:
-                    continue
-                if n not in words:
-                    words[n] = _length_candidates(lp, body, marg, peak, f0, f1, n)
-                c = framing.correction_symbols(lv, d)
-                for word, wm, greedy in words[n]:
-                    order = np.argsort(wm, kind="stable")
-                    for e in framing.erasure_steps(c):
-                        if greedy and e == 0:
-                            continue                      # tried above
-                        seg = decode(word, lv, tuple(sorted(order[:e].tolist())))
-                        if seg is not None:
-                            return seg
+
+        def lengths(offsets: Sequence[int], steps: Callable[[int], list[int]]) -> framing.Segment | None:
+            """Every level x length m + offset x candidate word x erasure count."""
+            for lv in self.levels:
+                for n in (m + k for k in offsets):
+                    d = framing.DATA_LENGTH[lv].get(n)
+                    if d is None:
+                        continue
+                    if n not in words:
+                        words[n] = _length_candidates(lp, body, marg, peak, f0, f1, n)
+                    for word, wm, greedy in words[n]:
+                        order = np.argsort(wm, kind="stable")
+                        for e in steps(framing.correction_symbols(lv, d)):
+                            if greedy and e == 0:
+                                continue                      # tried above
+                            seg = decode(word, lv, tuple(sorted(order[:e].tolist())))
+                            if seg is not None:
+                                return seg
+            return None
+
+        seg = lengths(framing.LENGTH_OFFSETS, framing.erasure_steps)
+        if seg is not None:
+            return seg
         # In low SNR the ASR often misreads the EOS and reads the noise
         # after the frame as tokens (then an EOS, or none): every shorter
         # codeword length is a candidate prefix (greedy only; counted in
@@ -1021,20 +1028,7 @@ class Receiver:
         # Both misses of the shipped receiver on 1000 clean random payloads
         # (random_payloads.py, seed 5) decode this way: a tripled <ACK> read
         # once, and the last two symbols dropped.
-        for lv in self.levels:
-            for n in (m + k for k in framing.WIDE_OFFSETS):
-                d = framing.DATA_LENGTH[lv].get(n)
-                if d is None:
-                    continue
-                if n not in words:
-                    words[n] = _length_candidates(lp, body, marg, peak, f0, f1, n)
-                for word, wm, _ in words[n]:
-                    order = np.argsort(wm, kind="stable")
-                    for e in framing.wide_erasure_steps(framing.correction_symbols(lv, d)):
-                        seg = decode(word, lv, tuple(sorted(order[:e].tolist())))
-                        if seg is not None:
-                            return seg
-        return None
+        return lengths(framing.WIDE_OFFSETS, framing.wide_erasure_steps)
 
     def _snr_db(self, p: _Pending, end: int) -> float | None:
         if p.noise_power is None or p.noise_power <= 1e-12:
