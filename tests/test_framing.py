@@ -349,3 +349,31 @@ def test_two_lost_or_extra_tokens_are_recovered_and_three_are_not(monkeypatch, l
     assert got is not None and list(got.payload) == ids and got.sender == 5
     monkeypatch.setattr(framing, "WIDE_OFFSETS", ())
     assert rx._decode_span(lp, body, peak, 0, lp.shape[0], True) is None
+
+
+def test_wide_words_are_counted_in_the_budget(monkeypatch):
+    full = framing.false_accept_bound()
+    monkeypatch.setattr(framing, "WIDE_OFFSETS", ())
+    assert 0.5e-7 < full - framing.false_accept_bound() < 1.5e-7
+    assert all(c not in framing.wide_erasure_steps(c) for c in range(1, 30))
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_length_candidates_have_the_asked_length(seed):
+    """Every candidate word of length n = m +- 1, m +- 2 has n symbols, n
+    margins and only speakable symbols; a word with fillers keeps the greedy
+    body in order around them."""
+    from edge_runtime.receiver import _length_candidates
+
+    rng = np.random.default_rng(seed)
+    m = int(rng.integers(4, 30))
+    body = rng.choice(framing.SPEAKABLE, m).tolist()
+    peak = np.sort(rng.choice(np.arange(1, 3 * m), m, replace=False))
+    marg = rng.uniform(0, 6, m).astype(np.float32)
+    lp = np.log(rng.dirichlet(np.ones(VOCAB_SIZE), 3 * m + 2)).astype(np.float32)
+    for k in (-2, -1, 1, 2):
+        for word, wm, greedy in _length_candidates(lp, body, marg, peak, 0, lp.shape[0], m + k):
+            assert len(word) == len(wm) == m + k and not greedy
+            assert all(t in framing.SPEAKABLE for t in word)
+            if k > 0 and np.isinf(wm).sum() == k:          # the gap words: fillers erased
+                assert [t for t, x in zip(word, wm) if np.isfinite(x)] == body
