@@ -274,16 +274,16 @@ def _length_candidates(lp: np.ndarray, body: list[int], marg: np.ndarray, peak: 
         keep = [i for i in range(m) if i not in gone]
         return [body[i] for i in keep], marg[keep], False
 
+    # gaps between token peaks (and the span's ends), widest first / narrowest first
+    wide = np.argsort(-np.diff(np.concatenate(([f0 - 1], peak, [f1]))), kind="stable")
+    narrow = np.argsort(np.diff(peak), kind="stable")
     if m >= 1 and n == m + 1:
-        wide = np.argsort(-np.diff(np.concatenate(([f0 - 1], peak, [f1]))), kind="stable")
         out += [insert([int(g)]) for g in wide[:k]]
     elif m >= 2 and n == m - 1:
-        out += [drop([int(g)]) for g in np.argsort(np.diff(peak), kind="stable")[:k]]
+        out += [drop([int(g)]) for g in narrow[:k]]
     elif m >= 2 and n == m + 2:
-        wide = np.argsort(-np.diff(np.concatenate(([f0 - 1], peak, [f1]))), kind="stable")
         out.append(insert([int(wide[0])] * 2))
     elif m >= 4 and n == m - 2:
-        narrow = np.argsort(np.diff(peak), kind="stable")
         pairs = [int(narrow[0])]
         pairs += [int(g) for g in narrow[1:] if abs(int(g) - pairs[0]) > 1][:1]
         if len(pairs) == 2:
