@@ -245,21 +245,20 @@ def false_accept_bound(levels: Sequence[int] = LEVELS) -> float:
     worst codeword length)."""
     total = 0.0
     for lv in levels:
-        worst_early = worst_final = 0.0
+        worst_early = worst_final = worst_wide = 0.0
         for n, d in DATA_LENGTH[lv].items():
             r, c = parity_symbols(lv, d), correction_symbols(lv, d)
             worst_early = max(worst_early, ball_fraction(n, r, c, 0))
             worst_final = max(worst_final, sum(ball_fraction(n, r, c, e) for e in erasure_steps(c)))
+            worst_wide = max(worst_wide, sum(ball_fraction(n, r, c, e) for e in wide_erasure_steps(c)))
+        reads = FINAL_WINDOWS + COMBINED_READS + SECOND_OPINIONS
         total += EARLY_ATTEMPTS * worst_early
         words = 1 + (len(LENGTH_OFFSETS) - 1) * LENGTH_CANDIDATES
-        total += (FINAL_WINDOWS + COMBINED_READS + SECOND_OPINIONS) * words * worst_final
+        total += reads * words * worst_final
         # open-ended spans: every shorter codeword length, greedy (receiver._decode_span)
-        total += (FINAL_WINDOWS + COMBINED_READS + SECOND_OPINIONS) * len(DATA_LENGTH[lv]) * worst_early
-        worst_wide = max(sum(ball_fraction(n, parity_symbols(lv, d), correction_symbols(lv, d), e)
-                             for e in wide_erasure_steps(correction_symbols(lv, d)))
-                         for n, d in DATA_LENGTH[lv].items())
-        total += (FINAL_WINDOWS + COMBINED_READS + SECOND_OPINIONS) * len(WIDE_OFFSETS) * \
-            WIDE_CANDIDATES * worst_wide
+        total += reads * len(DATA_LENGTH[lv]) * worst_early
+        # the m +- 2 words, last (receiver._decode_span)
+        total += reads * len(WIDE_OFFSETS) * WIDE_CANDIDATES * worst_wide
     return total
 
 
