@@ -30,8 +30,11 @@ NOISE_KINDS = ("white", "pink", "brown")
 TEXTURE_KINDS = ("babble", "clicks", "hum", "bursts", "whine")
 # Textures of sample_busy_channel only (kept out of TEXTURE_KINDS so that the
 # other channels draw exactly as before): "crowd" is many talkers, applause
-# and shouting swells together, the loudest sound in a cafe or a hall.
-BUSY_KINDS = ("crowd",)
+# and shouting swells together, the loudest sound in a cafe or a hall; "band"
+# is loud noise that puts its power in one or two octaves of the token band
+# (a cheering crowd's shouting, a fan, a grinder), so that the band the
+# message is read in must shift to the octaves the noise leaves alone.
+BUSY_KINDS = ("crowd", "band")
 
 
 def _bandpass(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -81,6 +84,13 @@ def texture_noise(n: int, kind: str, rng: np.random.Generator) -> np.ndarray:
         swell = _envelope(n, rng.uniform(0.2, 1.5), rng, depth=rng.uniform(0.3, 0.9))
         mix = rng.dirichlet([2.0, 1.0, 1.0])
         x = swell * (mix[0] * talkers + mix[1] * claps + mix[2] * colored_noise(n, "pink", rng))
+    elif kind == "band":      # loud noise in 0.7-2 octaves of the token band, under a swell
+        fc = float(np.exp(rng.uniform(np.log(400.0), np.log(2500.0))))
+        half = 2.0 ** (rng.uniform(0.7, 2.0) / 2)
+        voices = sum(_envelope(n, rng.uniform(1, 6), rng, depth=rng.uniform(0.3, 1.0)) * rng.standard_normal(n)
+                     for _ in range(int(rng.integers(2, 8))))
+        swell = _envelope(n, rng.uniform(0.2, 1.5), rng, depth=rng.uniform(0.3, 0.9))
+        x = swell * _bandpass(voices, fc / half, fc * half) + 0.1 * colored_noise(n, "pink", rng)
     elif kind == "whine":     # motors, alarms: a few drifting tones over hiss
         x = 0.3 * colored_noise(n, "white", rng)
         for _ in range(int(rng.integers(1, 4))):
@@ -319,14 +329,18 @@ def sample_harsh_channel(rng: np.random.Generator) -> ChannelParams:
 
 # sample_busy_channel's noise: kind -> probability.
 BUSY_NOISE = {"crowd": 0.35, "babble": 0.25, "bursts": 0.15, "clicks": 0.1, "whine": 0.05, "mixed": 0.1}
+# The loud channel (finetune_asr --p-loud): the busy channel with most of
+# its noise in one band of the tokens' octaves.
+LOUD_NOISE = {"band": 0.45, "crowd": 0.25, "babble": 0.1, "bursts": 0.1, "mixed": 0.1}
 
 
-def sample_busy_channel(rng: np.random.Generator) -> ChannelParams:
+def sample_busy_channel(rng: np.random.Generator, mix: dict[str, float] | None = None) -> ChannelParams:
     """Busy places (cafes, halls, kitchens): loud non-stationary noise,
     mostly crowds and talkers, at -8..6 dB, with a mild room (30 %), a small
     speaker (50 %) and microphone EQ. The harsh channel's textures sit at
     -3..20 dB and come with long rooms; a crowd at 0 dB is louder than the
-    message in its peaks. No measured data is used here."""
+    message in its peaks. ``mix``: the noise kinds' shares (BUSY_NOISE;
+    LOUD_NOISE for the loud channel). No measured data is used here."""
     p = ChannelParams(gain_db=float(rng.uniform(-12, 6)), speaker=bool(rng.random() < 0.5))
     if rng.random() < 0.5:
         p.eq = random_eq(rng)
@@ -334,8 +348,8 @@ def sample_busy_channel(rng: np.random.Generator) -> ChannelParams:
         p.rt60, p.drr_db, p.room = float(rng.uniform(0.2, 0.8)), float(rng.uniform(0, 10)), True
     if rng.random() < 0.3:
         p.drift = float(rng.uniform(-0.02, 0.02))
-    kinds = list(BUSY_NOISE)
-    p.noise_kind = str(rng.choice(kinds, p=list(BUSY_NOISE.values())))
+    mix = BUSY_NOISE if mix is None else mix
+    p.noise_kind = str(rng.choice(list(mix), p=list(mix.values())))
     p.snr_db = float(rng.uniform(-12, -3)) if p.noise_kind == "mixed" else float(rng.uniform(-8, 6))
     return p
 

@@ -113,6 +113,8 @@ def draw_channel(rng: np.random.Generator, kind: str, rooms: list[np.ndarray] | 
         return ch.sample_room_channel(rng, rooms or [])
     if kind == "busy":
         return ch.sample_busy_channel(rng)
+    if kind == "loud":
+        return ch.sample_busy_channel(rng, ch.LOUD_NOISE)
     if kind.startswith("rt60_"):
         return ch.ChannelParams(rt60=float(kind[5:-1]), drr_db=0.0, room=True, snr_db=15.0, noise_kind="mixed")
     raise ValueError(kind)
@@ -122,9 +124,16 @@ class Batches(torch.utils.data.IterableDataset):
     """Endless batches of (channel(cached audio) -> receiver mel, tokens)."""
 
     def __init__(self, cache: list, batch: int, seed: int, p_harsh: float,
-                 p_room: float = 0.0, rooms: list[np.ndarray] | None = None, p_busy: float = 0.0):
+                 p_room: float = 0.0, rooms: list[np.ndarray] | None = None, p_busy: float = 0.0,
+                 p_loud: float = 0.0):
         self.cache, self.batch, self.seed, self.p_harsh = cache, batch, seed, p_harsh
-        self.p_room, self.rooms, self.p_busy = p_room, rooms or [], p_busy
+        self.p_room, self.rooms, self.p_busy, self.p_loud = p_room, rooms or [], p_busy, p_loud
+
+    def channel_kind(self, u: float) -> str:
+        """The channel of an item drawn with u ~ U[0, 1): room, harsh, busy and
+        loud in turn take their fractions, the co-training channel the rest."""
+        edges = np.cumsum([self.p_room, self.p_harsh, self.p_busy, self.p_loud])
+        return ("room", "harsh", "busy", "loud", "train")[int(np.searchsorted(edges, u, side="right"))]
 
     def __iter__(self):
         torch.set_num_threads(1)
@@ -136,8 +145,7 @@ class Batches(torch.utils.data.IterableDataset):
             for i in pick:
                 seq, wav = self.cache[int(i)]
                 u = rng.random()
-                kind = ("room" if u < self.p_room else "harsh" if u < self.p_room + self.p_harsh
-                        else "busy" if u < self.p_room + self.p_harsh + self.p_busy else "train")
+                kind = self.channel_kind(u)
                 mels.append(receive_window(wav, draw_channel(rng, kind, self.rooms), rng))
                 toks.append(np.array(seq, np.int64))
             mel, mel_len = pad_stack(mels)
@@ -148,15 +156,17 @@ class Batches(torch.utils.data.IterableDataset):
 def validation_set(cache: list, random_cache: list, doubled_cache: list, seed: int = 11,
                    rate_caches: dict | None = None,
                    rooms: list[np.ndarray] | None = None,
-                   busy: bool = False) -> dict[str, list[tuple[list[int], np.ndarray]]]:
+                   busy: bool = False, loud: bool = False) -> dict[str, list[tuple[list[int], np.ndarray]]]:
     """Fixed channel draws: the same mels every validation. "random_ids" is the
     co-training channel on uniformly random payloads, "doubled" on
     doubled_payloads; ``rate_caches`` adds the
     RATE_CHANNELS sets (name -> cache spoken at that rate), ``rooms`` a
     "room" set (sample_room_channel over these responses, none of them
-    the training bank's), ``busy`` a "busy" set (sample_busy_channel)."""
+    the training bank's), ``busy`` a "busy" set (sample_busy_channel) and
+    ``loud`` a "loud" set (the same with channel.LOUD_NOISE)."""
     out = {}
-    for kind in VAL_CHANNELS + (("room",) if rooms else ()) + (("busy",) if busy else ()):
+    for kind in (VAL_CHANNELS + (("room",) if rooms else ()) + (("busy",) if busy else ())
+                 + (("loud",) if loud else ())):
         rng = np.random.default_rng([seed, len(kind)])
         items = {"random_ids": random_cache, "doubled": doubled_cache}.get(kind, cache)
         out[kind] = [(seq, receive_window(wav, draw_channel(rng, kind, rooms), rng)) for seq, wav in items]
@@ -197,6 +207,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--p-busy", type=float, default=0.0,
                    help="fraction of items from the busy-place channel (channel.sample_busy_channel: "
                         "crowds, talkers, bursts at -8..6 dB, mild rooms); adds a 'busy' validation set")
+    p.add_argument("--p-loud", type=float, default=0.0,
+                   help="fraction of items from the loud channel (the busy-place channel with most noise "
+                        "in one or two octaves of the token band, channel.LOUD_NOISE); adds a 'loud' "
+                        "validation set")
     p.add_argument("--rooms", type=int, default=300, help="image-source responses drawn once for --p-room")
     p.add_argument("--cache", type=int, default=2000, help="training messages whose audio is cached")
     p.add_argument("--random-frac", type=float, default=0.4,
@@ -246,9 +260,10 @@ def check_args(a: argparse.Namespace) -> int | None:
     if not a.checkpoint.is_file():
         print(f"artoo-finetune-asr: checkpoint not found: {a.checkpoint}", file=sys.stderr)
         return 2
-    fracs = (a.p_harsh, a.p_room, a.p_busy)
+    fracs = (a.p_harsh, a.p_room, a.p_busy, a.p_loud)
     if min(fracs) < 0 or sum(fracs) > 1 + 1e-9:
-        print(f"artoo-finetune-asr: --p-harsh + --p-room + --p-busy must lie in [0, 1], got {sum(fracs):g}",
+        print(f"artoo-finetune-asr: --p-harsh + --p-room + --p-busy + --p-loud must lie in [0, 1], "
+              f"got {sum(fracs):g}",
               file=sys.stderr)
         return 2
     return None
@@ -331,7 +346,7 @@ def build_validation(a: argparse.Namespace, tts: TTS, corpus: dict, fpts: list[i
                      val_rooms: list[np.ndarray] | None) -> dict[str, list[tuple[list[int], np.ndarray]]]:
     """The fixed validation sets (validation_set): --val-size corpus, random and
     doubled messages, the fast/slow sets when --fpt names several rates, the
-    room set with --p-room, the busy set with --p-busy."""
+    room set with --p-room, the busy set with --p-busy, the loud set with --p-loud."""
     rates = {}
     if len(fpts) > 1:
         rates = {name: token_audio_cache(tts, corpus["val"][: a.val_size], a.seed + 3 + k, False, (f,))
@@ -339,13 +354,13 @@ def build_validation(a: argparse.Namespace, tts: TTS, corpus: dict, fpts: list[i
     return validation_set(token_audio_cache(tts, corpus["val"][: a.val_size], a.seed + 1, False),
                           token_audio_cache(tts, random_payloads(a.val_size, a.seed + 1000), a.seed + 2, False),
                           token_audio_cache(tts, doubled_payloads(a.val_size, a.seed + 1000), a.seed + 5, False),
-                          rate_caches=rates, rooms=val_rooms, busy=a.p_busy > 0)
+                          rate_caches=rates, rooms=val_rooms, busy=a.p_busy > 0, loud=a.p_loud > 0)
 
 
 def batch_stream(a: argparse.Namespace, cache: list, rooms: list[np.ndarray] | None, step: int) -> Iterator:
     """Endless training batches, inline (--workers 0) or from worker processes;
     seeded from seed + step, so a resumed run draws fresh ones."""
-    data = Batches(cache, a.batch_size, a.seed + step, a.p_harsh, a.p_room, rooms, a.p_busy)
+    data = Batches(cache, a.batch_size, a.seed + step, a.p_harsh, a.p_room, rooms, a.p_busy, a.p_loud)
     return iter(torch.utils.data.DataLoader(data, batch_size=None, num_workers=a.workers,
                                             persistent_workers=a.workers > 0) if a.workers else data)
 

@@ -207,6 +207,52 @@ def test_busy_channel_is_loud_and_crowded(tmp_path):
     assert main(args[:-1] + ["0.8"]) == 2      # 0.5 harsh + 0.8 busy > 1
 
 
+def test_loud_channel_puts_its_noise_in_one_band(tmp_path):
+    """The loud channel's "band" texture is unit-power and keeps most of its
+    power within two octaves inside the token band (a busy-place crowd
+    spreads over all of it); the loud mix draws it most, the busy and harsh
+    channels never; artoo-finetune-asr --p-loud adds a 'loud' validation
+    set, and the four fractions must fit in 1."""
+    from collections import Counter
+    from pathlib import Path
+
+    from exporter import channel as ch
+    from exporter.finetune_asr import Batches, main
+
+    rng = np.random.default_rng(3)
+    f = np.fft.rfftfreq(48_000, 1.0 / ch.SR)
+
+    def in_two_octaves(x: np.ndarray) -> float:
+        """The largest share of x's power within two octaves, 100 Hz..16 kHz."""
+        p = np.abs(np.fft.rfft(x.astype(np.float64))) ** 2
+        return max(p[(f >= lo) & (f < 4 * lo)].sum() for lo in np.geomspace(100, 4000, 60)) / p.sum()
+
+    band, crowd = [], []
+    for _ in range(8):
+        x = ch.colored_noise(48_000, "band", rng)
+        assert x.dtype == np.float32 and np.mean(x.astype(np.float64) ** 2) == pytest.approx(1.0, rel=1e-3)
+        band.append(in_two_octaves(x))
+        crowd.append(in_two_octaves(ch.colored_noise(48_000, "crowd", rng)))
+    assert min(band) > 0.7 and np.median(band) > 0.85 > np.median(crowd)
+    kinds = Counter(ch.sample_busy_channel(rng, ch.LOUD_NOISE).noise_kind for _ in range(600))
+    assert set(kinds) == set(ch.LOUD_NOISE) and kinds["band"] == max(kinds.values())
+    assert all(ch.sample_busy_channel(rng).noise_kind != "band" for _ in range(300))
+    assert all(ch.sample_harsh_channel(rng).noise_kind != "band" for _ in range(300))
+    # the channel kinds in the fractions' order; with no --p-loud, the old draws
+    b = Batches([], 1, 0, p_harsh=0.2, p_room=0.3, p_busy=0.1, p_loud=0.25)
+    assert [b.channel_kind(u) for u in (0.0, 0.29, 0.3, 0.49, 0.5, 0.6, 0.84, 0.85, 0.99)] == \
+        ["room", "room", "harsh", "harsh", "busy", "loud", "loud", "train", "train"]
+    old = Batches([], 1, 0, p_harsh=0.2, p_room=0.3, p_busy=0.1)      # no --p-loud: as before
+    assert [old.channel_kind(u) for u in (0.59, 0.6, 0.99)] == ["busy", "train", "train"]
+    ckpt = str(Path(__file__).resolve().parents[1] / "models" / "artoo.pt")
+    args = ["--checkpoint", ckpt, "--steps", "1", "--batch-size", "2", "--cache", "4", "--val-size", "2",
+            "--val-every", "1", "--workers", "0", "--quiet", "--out", str(tmp_path), "--p-loud", "0.5"]
+    assert main(args) == 0
+    val = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()][-1]["val"]
+    assert "loud" in val and "busy" not in val
+    assert main(args + ["--p-busy", "0.4"]) == 2      # 0.5 harsh + 0.5 loud + 0.4 busy > 1
+
+
 def test_warm_started_room_cotraining_smoke(tmp_path):
     """--init takes both networks from a checkpoint; --p-room sends the waveform
     path through image-source rooms and adds the room validation row."""
