@@ -107,3 +107,30 @@ def test_real_noise_alone_gives_nothing_valid(bundle):
     wav, _ = S.noise_only(10.0, seed=11)
     got = S.receive(Receiver(bundle=bundle), wav)
     assert not [r.text for r in got if r.valid]
+
+
+def test_compare_streams_sums_the_rows_every_file_has(tmp_path):
+    """compare_streams: a row one file lacks shows '-' and stays out of the
+    sum; wrong-valid is summed over every row; a missing file exits 2."""
+    import json
+
+    from benchmarks.compare_streams import main, table
+
+    def row(name, em, wrong=0):
+        return {"condition": name, "em": em, "n": 100, "wrong_valid": wrong}
+
+    a = {"conditions": [row("clean", 100), row("mixed_-10dB", 42, 1)]}
+    b = {"conditions": [row("clean", 99), row("mixed_-10dB", 50), row("babble_0dB", 97)]}
+    runs = [{r["condition"]: r for r in x["conditions"]} for x in (a, b)]
+    lines = table(runs, ["a", "b"]).splitlines()
+    assert lines[0].split() == ["row", "a", "b"]
+    assert lines[3].split() == ["babble_0dB", "-", "97/100"]
+    assert lines[4].split() == ["sum", "(2", "rows)", "142/200", "149/200"]
+    assert lines[5].split() == ["wrong", "valid", "1", "0"]
+    fa, fb = tmp_path / "a.json", tmp_path / "b.json"
+    fa.write_text(json.dumps(a))
+    fb.write_text(json.dumps(b))
+    assert main([str(fa), str(fb), "--labels", "x,y"]) == 0
+    with pytest.raises(SystemExit) as e:
+        main([str(fa), str(tmp_path / "missing.json")])
+    assert e.value.code == 2
