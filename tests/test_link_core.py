@@ -188,11 +188,15 @@ def test_robots_one_to_four_never_start_in_the_same_slot(bundle):
     latest chirp, so no two data frames ever overlap and all are acknowledged."""
     t = LinkTiming()
     ids = (1, 2, 3, 4)
-    rs = [bl.make_robot(i, bundle, [(ids[(k + 1) % 4], vocab.encode(w)) for w in ("<STOP>", "hi", "<GO>")],
+    # Four messages each: most starts find the air idle long enough for
+    # immediate access, so the contended ones are few (5 of 16 with the
+    # stage-5 and the stage-6 receiver; with three messages each, stage 6
+    # left only 3 of 12).
+    rs = [bl.make_robot(i, bundle, [(ids[(k + 1) % 4], vocab.encode(w)) for w in ("<STOP>", "hi", "<GO>", "ok")],
                         True, 0, t) for k, i in enumerate(ids)]
     air = bl.Air(120.0, 0.0, 0)
     bl.simulate(rs, air, 115.0, progress=False)
-    assert all(o.state == "acknowledged" for r in rs for o in r.sent) and sum(len(r.sent) for r in rs) == 12
+    assert all(o.state == "acknowledged" for r in rs for o in r.sent) and sum(len(r.sent) for r in rs) == 16
     hit, n, pairs = bl.collisions(air)
     assert hit == 0, pairs
     # every data frame started at its robot's slot of a round laid from the
