@@ -53,6 +53,16 @@ VAL_CHANNELS = ("train", "harsh", "rt60_1.2s", "random_ids", "doubled")
 # Validation sets spoken at another rate than the shipped chip (--fpt): name ->
 # (frames per token, channel kind).
 RATE_CHANNELS = {"fast": (3, "train"), "slow": (9, "harsh")}
+# Every validation set's name, in a fixed order: its index seeds the set's
+# channel draws, so no two sets share a random stream.
+VAL_SET_NAMES = VAL_CHANNELS + ("room", "busy", "loud") + tuple(RATE_CHANNELS)
+
+
+def validation_rng(seed: int, name: str) -> np.random.Generator:
+    """The channel-draw stream of validation set ``name``. (Until stage 7 the
+    stream was seeded by len(name), so "train"/"harsh" and
+    "room"/"busy"/"loud" drew the same SNRs, rooms and gains.)"""
+    return np.random.default_rng([seed, 100 + VAL_SET_NAMES.index(name)])
 
 
 def fitting_fpt(n_tokens: int, fpt: int) -> int:
@@ -167,11 +177,11 @@ def validation_set(cache: list, random_cache: list, doubled_cache: list, seed: i
     out = {}
     for kind in (VAL_CHANNELS + (("room",) if rooms else ()) + (("busy",) if busy else ())
                  + (("loud",) if loud else ())):
-        rng = np.random.default_rng([seed, len(kind)])
+        rng = validation_rng(seed, kind)
         items = {"random_ids": random_cache, "doubled": doubled_cache}.get(kind, cache)
         out[kind] = [(seq, receive_window(wav, draw_channel(rng, kind, rooms), rng)) for seq, wav in items]
     for name, items in (rate_caches or {}).items():
-        rng = np.random.default_rng([seed, len(name), 5])
+        rng = validation_rng(seed, name)
         kind = RATE_CHANNELS[name][1]
         out[name] = [(seq, receive_window(wav, draw_channel(rng, kind), rng)) for seq, wav in items]
     return out

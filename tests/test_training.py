@@ -253,6 +253,19 @@ def test_loud_channel_puts_its_noise_in_one_band(tmp_path):
     assert main(args + ["--p-busy", "0.4"]) == 2      # 0.5 harsh + 0.5 loud + 0.4 busy > 1
 
 
+def test_validation_sets_draw_from_their_own_streams():
+    """No two validation sets share a channel-draw stream (the old len(name)
+    seed gave train/harsh and room/busy/loud the same SNRs and rooms), and a
+    set's stream is the same every run."""
+    from exporter.finetune_asr import VAL_SET_NAMES, validation_rng
+
+    assert len(set(VAL_SET_NAMES)) == len(VAL_SET_NAMES)
+    firsts = {name: tuple(validation_rng(11, name).random(4)) for name in VAL_SET_NAMES}
+    assert len(set(firsts.values())) == len(VAL_SET_NAMES)
+    assert firsts["busy"] == tuple(validation_rng(11, "busy").random(4))
+    assert firsts["busy"] != tuple(np.random.default_rng([11, len("busy")]).random(4))
+
+
 def test_warm_started_room_cotraining_smoke(tmp_path):
     """--init takes both networks from a checkpoint; --p-room sends the waveform
     path through image-source rooms and adds the room validation row."""
