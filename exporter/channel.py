@@ -278,6 +278,10 @@ class ChannelParams:
     noise_kind: str = "white"
     rir: np.ndarray | None = None  # a precomputed response (shoebox_bank) instead of rt60's
     speaker: bool = False          # small_speaker band first
+    # The microphone and its mount, after the room and the ambient noise
+    # (both reach the capsule): a spectral tilt and resonances (random_mic).
+    mic_tilt_db_per_oct: float = 0.0
+    mic_eq: list[tuple[float, float, float]] | None = None
 
 
 def random_eq(rng: np.random.Generator, gain_db: tuple[float, float] = (-8.0, 8.0),
@@ -286,6 +290,32 @@ def random_eq(rng: np.random.Generator, gain_db: tuple[float, float] = (-8.0, 8.
     Q 0.5-2.5) for ChannelParams.eq: a loudspeaker's or microphone's colour."""
     return [(float(np.exp(rng.uniform(np.log(150), np.log(5000)))), float(rng.uniform(*gain_db)),
              float(rng.uniform(0.5, 2.5))) for _ in range(int(rng.integers(1, max_bands + 1)))]
+
+
+# The receiver's equaliser (edge_runtime.equalize) straightens a window tilted
+# by more than its deadband (2.5 dB/oct), so the ASR must read what is left:
+# tilts up to about the deadband, which the co-training channel never drew.
+MIC_TILT_DB_PER_OCT = 3.0
+
+
+def tilt(x: np.ndarray, db_per_oct: float, pivot_hz: float = 1000.0, max_db: float = 12.0) -> np.ndarray:
+    """A straight spectral slope through pivot_hz (0 dB there), at most
+    +-max_db, applied in the frequency domain."""
+    if not db_per_oct:
+        return np.asarray(x, np.float32)
+    f = np.fft.rfftfreq(len(x), 1.0 / SR)
+    g_db = np.clip(db_per_oct * np.log2(np.maximum(f, 20.0) / pivot_hz), -max_db, max_db)
+    return np.fft.irfft(np.fft.rfft(x) * 10 ** (g_db / 20), n=len(x)).astype(np.float32)
+
+
+def random_mic(rng: np.random.Generator, p: ChannelParams) -> ChannelParams:
+    """Give p a microphone: a tilt uniform in +-MIC_TILT_DB_PER_OCT and 1-3
+    resonances or notches of a capsule, a mount or an ear-like housing
+    (random_eq, +-10 dB). Parameters chosen from the equaliser's design, not
+    from measured responses."""
+    p.mic_tilt_db_per_oct = float(rng.uniform(-MIC_TILT_DB_PER_OCT, MIC_TILT_DB_PER_OCT))
+    p.mic_eq = random_eq(rng, gain_db=(-10.0, 10.0), max_bands=3)
+    return p
 
 
 def sample_channel(rng: np.random.Generator, snr_range: tuple[float, float] = (-5.0, 30.0), p_clean: float = 0.05) -> ChannelParams:
@@ -403,7 +433,8 @@ def sample_room_channel(rng: np.random.Generator, bank: list[np.ndarray]) -> Cha
 
 
 def apply_channel(x: np.ndarray, p: ChannelParams, rng: np.random.Generator) -> np.ndarray:
-    """Speaker (EQ, clipping) -> room (reverb) -> clock (drift) -> ambient noise -> mic gain.
+    """Speaker (EQ, clipping) -> room (reverb) -> clock (drift) -> ambient noise
+    -> microphone (tilt, resonances) -> mic gain.
     The input is assumed peak-normalised (the transmitter plays at 0.9 peak)."""
     clean_ref = active_power(x)
     y = np.asarray(x, np.float32)
@@ -422,6 +453,9 @@ def apply_channel(x: np.ndarray, p: ChannelParams, rng: np.random.Generator) -> 
     y = drift(y, p.drift)
     if p.snr_db is not None:
         y = add_noise(y, p.snr_db, p.noise_kind, rng, ref_power=active_power(y) if clean_ref > 0 else None)
+    y = tilt(y, p.mic_tilt_db_per_oct)
+    for f0, g, q in p.mic_eq or []:
+        y = peaking_eq(y, f0, g, q)
     return (y * 10 ** (p.gain_db / 20)).astype(np.float32)
 
 

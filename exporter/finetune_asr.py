@@ -55,7 +55,7 @@ VAL_CHANNELS = ("train", "harsh", "rt60_1.2s", "random_ids", "doubled")
 RATE_CHANNELS = {"fast": (3, "train"), "slow": (9, "harsh")}
 # Every validation set's name, in a fixed order: its index seeds the set's
 # channel draws, so no two sets share a random stream.
-VAL_SET_NAMES = VAL_CHANNELS + ("room", "busy", "loud") + tuple(RATE_CHANNELS)
+VAL_SET_NAMES = VAL_CHANNELS + ("room", "busy", "loud") + tuple(RATE_CHANNELS) + ("mic",)
 
 
 def validation_rng(seed: int, name: str) -> np.random.Generator:
@@ -125,6 +125,8 @@ def draw_channel(rng: np.random.Generator, kind: str, rooms: list[np.ndarray] | 
         return ch.sample_busy_channel(rng)
     if kind == "loud":
         return ch.sample_busy_channel(rng, ch.LOUD_NOISE)
+    if kind == "mic":       # validation: the room channel, every item through a microphone
+        return ch.random_mic(rng, ch.sample_room_channel(rng, rooms or []))
     if kind.startswith("rt60_"):
         return ch.ChannelParams(rt60=float(kind[5:-1]), drr_db=0.0, room=True, snr_db=15.0, noise_kind="mixed")
     raise ValueError(kind)
@@ -135,9 +137,10 @@ class Batches(torch.utils.data.IterableDataset):
 
     def __init__(self, cache: list, batch: int, seed: int, p_harsh: float,
                  p_room: float = 0.0, rooms: list[np.ndarray] | None = None, p_busy: float = 0.0,
-                 p_loud: float = 0.0):
+                 p_loud: float = 0.0, p_mic: float = 0.0):
         self.cache, self.batch, self.seed, self.p_harsh = cache, batch, seed, p_harsh
         self.p_room, self.rooms, self.p_busy, self.p_loud = p_room, rooms or [], p_busy, p_loud
+        self.p_mic = p_mic
 
     def channel_kind(self, u: float) -> str:
         """The channel of an item drawn with u ~ U[0, 1): room, harsh, busy and
@@ -156,7 +159,11 @@ class Batches(torch.utils.data.IterableDataset):
                 seq, wav = self.cache[int(i)]
                 u = rng.random()
                 kind = self.channel_kind(u)
-                mels.append(receive_window(wav, draw_channel(rng, kind, self.rooms), rng))
+                params = draw_channel(rng, kind, self.rooms)
+                # no extra draw without --p-mic: the old runs' draws are unchanged
+                if self.p_mic and rng.random() < self.p_mic:
+                    ch.random_mic(rng, params)
+                mels.append(receive_window(wav, params, rng))
                 toks.append(np.array(seq, np.int64))
             mel, mel_len = pad_stack(mels)
             tok, tok_len = pad_stack(toks, vocab.PAD)
@@ -166,17 +173,18 @@ class Batches(torch.utils.data.IterableDataset):
 def validation_set(cache: list, random_cache: list, doubled_cache: list, seed: int = 11,
                    rate_caches: dict | None = None,
                    rooms: list[np.ndarray] | None = None,
-                   busy: bool = False, loud: bool = False) -> dict[str, list[tuple[list[int], np.ndarray]]]:
+                   busy: bool = False, loud: bool = False, mic: bool = False) -> dict[str, list[tuple[list[int], np.ndarray]]]:
     """Fixed channel draws: the same mels every validation. "random_ids" is the
     co-training channel on uniformly random payloads, "doubled" on
     doubled_payloads; ``rate_caches`` adds the
     RATE_CHANNELS sets (name -> cache spoken at that rate), ``rooms`` a
     "room" set (sample_room_channel over these responses, none of them
     the training bank's), ``busy`` a "busy" set (sample_busy_channel) and
-    ``loud`` a "loud" set (the same with channel.LOUD_NOISE)."""
+    ``loud`` a "loud" set (the same with channel.LOUD_NOISE), ``mic`` a
+    "mic" set (the room channel through channel.random_mic)."""
     out = {}
     for kind in (VAL_CHANNELS + (("room",) if rooms else ()) + (("busy",) if busy else ())
-                 + (("loud",) if loud else ())):
+                 + (("loud",) if loud else ()) + (("mic",) if mic else ())):
         rng = validation_rng(seed, kind)
         items = {"random_ids": random_cache, "doubled": doubled_cache}.get(kind, cache)
         out[kind] = [(seq, receive_window(wav, draw_channel(rng, kind, rooms), rng)) for seq, wav in items]
@@ -221,6 +229,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fraction of items from the loud channel (the busy-place channel with most noise "
                         "in one or two octaves of the token band, channel.LOUD_NOISE); adds a 'loud' "
                         "validation set")
+    p.add_argument("--p-mic", type=float, default=0.0,
+                   help="fraction of items, whatever their channel, that also pass through a "
+                        "microphone (channel.random_mic: a tilt within the receiver equaliser's "
+                        "deadband and 1-3 resonances); adds a 'mic' validation set")
     p.add_argument("--rooms", type=int, default=300, help="image-source responses drawn once for --p-room")
     p.add_argument("--cache", type=int, default=2000, help="training messages whose audio is cached")
     p.add_argument("--random-frac", type=float, default=0.4,
@@ -275,6 +287,9 @@ def check_args(a: argparse.Namespace) -> int | None:
         print(f"artoo-finetune-asr: --p-harsh + --p-room + --p-busy + --p-loud must lie in [0, 1], "
               f"got {sum(fracs):g}",
               file=sys.stderr)
+        return 2
+    if not 0 <= a.p_mic <= 1:
+        print(f"artoo-finetune-asr: --p-mic must lie in [0, 1], got {a.p_mic:g}", file=sys.stderr)
         return 2
     return None
 
@@ -356,7 +371,7 @@ def build_validation(a: argparse.Namespace, tts: TTS, corpus: dict, fpts: list[i
                      val_rooms: list[np.ndarray] | None) -> dict[str, list[tuple[list[int], np.ndarray]]]:
     """The fixed validation sets (validation_set): --val-size corpus, random and
     doubled messages, the fast/slow sets when --fpt names several rates, the
-    room set with --p-room, the busy set with --p-busy, the loud set with --p-loud."""
+    room set with --p-room, the busy set with --p-busy, the loud set with --p-loud, the mic set with --p-mic."""
     rates = {}
     if len(fpts) > 1:
         rates = {name: token_audio_cache(tts, corpus["val"][: a.val_size], a.seed + 3 + k, False, (f,))
@@ -364,13 +379,15 @@ def build_validation(a: argparse.Namespace, tts: TTS, corpus: dict, fpts: list[i
     return validation_set(token_audio_cache(tts, corpus["val"][: a.val_size], a.seed + 1, False),
                           token_audio_cache(tts, random_payloads(a.val_size, a.seed + 1000), a.seed + 2, False),
                           token_audio_cache(tts, doubled_payloads(a.val_size, a.seed + 1000), a.seed + 5, False),
-                          rate_caches=rates, rooms=val_rooms, busy=a.p_busy > 0, loud=a.p_loud > 0)
+                          rate_caches=rates, rooms=val_rooms, busy=a.p_busy > 0, loud=a.p_loud > 0,
+                          mic=a.p_mic > 0)
 
 
 def batch_stream(a: argparse.Namespace, cache: list, rooms: list[np.ndarray] | None, step: int) -> Iterator:
     """Endless training batches, inline (--workers 0) or from worker processes;
     seeded from seed + step, so a resumed run draws fresh ones."""
-    data = Batches(cache, a.batch_size, a.seed + step, a.p_harsh, a.p_room, rooms, a.p_busy, a.p_loud)
+    data = Batches(cache, a.batch_size, a.seed + step, a.p_harsh, a.p_room, rooms, a.p_busy, a.p_loud,
+                   a.p_mic)
     return iter(torch.utils.data.DataLoader(data, batch_size=None, num_workers=a.workers,
                                             persistent_workers=a.workers > 0) if a.workers else data)
 

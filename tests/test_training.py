@@ -253,6 +253,41 @@ def test_loud_channel_puts_its_noise_in_one_band(tmp_path):
     assert main(args + ["--p-busy", "0.4"]) == 2      # 0.5 harsh + 0.5 loud + 0.4 busy > 1
 
 
+def test_microphone_response_tilts_and_colours(tmp_path):
+    """channel.tilt makes the slope it is asked for (0 dB at the pivot, capped),
+    random_mic stays within the equaliser's deadband, a channel without a
+    microphone is untouched, and artoo-finetune-asr --p-mic adds a 'mic'
+    validation set and refuses a fraction outside [0, 1]."""
+    from pathlib import Path
+
+    from exporter import channel as ch
+    from exporter.finetune_asr import main
+
+    rng = np.random.default_rng(4)
+    x = rng.standard_normal(64_000).astype(np.float32)
+    y = ch.tilt(x, 4.0)
+    f = np.fft.rfftfreq(len(x), 1.0 / ch.SR)
+    ratio_db = 10 * np.log10(np.abs(np.fft.rfft(y)) ** 2 / np.abs(np.fft.rfft(x)) ** 2)
+    for hz, want in ((250, -8.0), (1000, 0.0), (2000, 4.0), (4000, 8.0), (8000, 12.0)):
+        assert ratio_db[np.argmin(np.abs(f - hz))] == pytest.approx(want, abs=0.05)
+    assert ratio_db[np.argmin(np.abs(f - 16000))] == pytest.approx(12.0, abs=0.05)   # capped
+    assert np.array_equal(ch.tilt(x, 0.0), x)
+    mics = [ch.random_mic(rng, ch.ChannelParams()) for _ in range(300)]
+    tilts = [m.mic_tilt_db_per_oct for m in mics]
+    assert max(map(abs, tilts)) <= ch.MIC_TILT_DB_PER_OCT and min(tilts) < -2.5 and max(tilts) > 2.5
+    assert all(1 <= len(m.mic_eq) <= 3 for m in mics)
+    p = ch.ChannelParams(gain_db=-3.0)
+    assert np.array_equal(ch.apply_channel(x, p, rng), (x * 10 ** (-3 / 20)).astype(np.float32))
+    assert not np.allclose(ch.apply_channel(x, ch.random_mic(rng, ch.ChannelParams()), rng), x)
+    ckpt = str(Path(__file__).resolve().parents[1] / "models" / "artoo.pt")
+    args = ["--checkpoint", ckpt, "--steps", "1", "--batch-size", "2", "--cache", "4", "--val-size", "2",
+            "--val-every", "1", "--workers", "0", "--quiet", "--out", str(tmp_path), "--p-mic", "0.5"]
+    assert main(args) == 0
+    val = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()][-1]["val"]
+    assert "mic" in val
+    assert main(args[:-1] + ["1.5"]) == 2
+
+
 def test_validation_sets_draw_from_their_own_streams():
     """No two validation sets share a channel-draw stream (the old len(name)
     seed gave train/harsh and room/busy/loud the same SNRs and rooms), and a
