@@ -76,7 +76,11 @@ def test_ordinary_windows_are_left_exactly_alone(tts_windows):
 @needs_models
 @pytest.mark.parametrize("db", [-12.0, 12.0])
 def test_a_strongly_tilted_message_is_read_only_with_the_equaliser(tts_windows, db):
-    """An extreme mount (+-12 dB/octave) at 20 dB white noise."""
+    """An extreme mount (+-12 dB/octave) at 20 dB white noise: the equaliser
+    reads all four messages, the receiver alone fewer. (Stage 6 alone read at
+    most 1 of 4; stage 7, trained on microphone tilts within +-3 dB/octave,
+    reads 2 at -12 and 3 at +12. Past +-12 the equaliser's 15 dB cap is
+    reached and it no longer reads every message.)"""
     from edge_runtime import Receiver
     from exporter import channel as ch
 
@@ -93,7 +97,7 @@ def test_a_strongly_tilted_message_is_read_only_with_the_equaliser(tts_windows, 
             n_eq += rx.stats["equalized"]
         got[eq] = (ok, n_eq > 0)
     assert got[True] == (4, True)
-    assert got[False][0] <= 1 and not got[False][1]
+    assert got[False][0] < 4 and not got[False][1]
 
 
 # ---------------------------------------------------------------------------- late reverberation
