@@ -13,6 +13,8 @@ the co-training channel (channel.sample_channel) and half from
 channel.sample_harsh_channel (room_rir up to RT60 2.5 s, synthetic noise
 textures), and with ``--p-room`` from channel.sample_room_channel
 (image-source shoeboxes 0.5-5 m, a small speaker, noise down to -10 dB),
+``--p-busy``/``--p-loud`` from the busy-place channels (sample_busy_channel),
+and with ``--p-mic`` any item also through a microphone (channel.random_mic),
 cut and normalised as the receiver does (data.receive_window).
 
 Writes OUT/last.pt every --ckpt-every steps (resumable with --resume) and
