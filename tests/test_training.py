@@ -1,5 +1,6 @@
 """Torch side: twins of the numpy core, the length regulator, a training smoke run."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,6 +10,15 @@ torch = pytest.importorskip("torch")
 from edge_runtime import griffinlim, mel, synth, vocab  # noqa: E402
 from exporter.features import TorchFrontEnd  # noqa: E402
 from exporter.models import ASR, TTS, count_params, length_regulate  # noqa: E402
+
+SHIPPED_CKPT = str(Path(__file__).resolve().parents[1] / "models" / "artoo.pt")
+
+
+def one_step_finetune(tmp_path, *extra: str) -> list[str]:
+    """artoo-finetune-asr arguments for one step on the shipped checkpoint
+    (2 items, a 4-message cache, 2-message validation sets), plus ``extra``."""
+    return ["--checkpoint", SHIPPED_CKPT, "--steps", "1", "--batch-size", "2", "--cache", "4", "--val-size", "2",
+            "--val-every", "1", "--workers", "0", "--quiet", "--out", str(tmp_path), *extra]
 
 
 def test_mel_parity_numpy_torch():
@@ -97,9 +107,7 @@ def test_harsh_channel_pieces_are_sane():
 def test_finetune_asr_smoke(tmp_path):
     from exporter.finetune_asr import main
 
-    from pathlib import Path
-
-    ckpt = str(Path(__file__).resolve().parents[1] / "models" / "artoo.pt")
+    ckpt = SHIPPED_CKPT
     args = ["--checkpoint", ckpt, "--steps", "3", "--batch-size", "3", "--cache", "6", "--val-size", "3",
             "--val-every", "3", "--ckpt-every", "3", "--workers", "0", "--quiet", "--out", str(tmp_path)]
     assert main(args) == 0
@@ -122,11 +130,9 @@ def test_finetune_asr_across_rates_and_strides(tmp_path):
     """--time-stride 2 warm-starts from the stride-4 checkpoint, --fpt speaks
     the cache at several rates (fast/slow validation sets), --doubled-frac adds
     repeated symbols; a resume keeps the run's stride."""
-    from pathlib import Path
-
     from exporter.finetune_asr import doubled_payloads, fitting_fpt, main
 
-    ckpt = str(Path(__file__).resolve().parents[1] / "models" / "artoo.pt")
+    ckpt = SHIPPED_CKPT
     args = ["--checkpoint", ckpt, "--steps", "2", "--batch-size", "2", "--cache", "6", "--val-size", "2",
             "--val-every", "2", "--ckpt-every", "2", "--workers", "0", "--quiet", "--out", str(tmp_path),
             "--time-stride", "2", "--fpt", "3,6,9", "--doubled-frac", "0.5"]
@@ -149,8 +155,6 @@ def test_room_channel_uses_its_bank(tmp_path):
     """The room channel draws image-source responses from a bank computed
     once (shoebox_bank), passes the small-speaker band, and reaches -10 dB;
     artoo-finetune-asr --p-room adds a 'room' validation set."""
-    from pathlib import Path
-
     from exporter import channel as ch
     from exporter.finetune_asr import main
 
@@ -164,10 +168,7 @@ def test_room_channel_uses_its_bank(tmp_path):
     x = np.sin(np.arange(8000) * 2 * np.pi * 100 / 16000).astype(np.float32) * 0.5
     quiet = ch.apply_channel(x, ch.ChannelParams(speaker=True), rng)
     assert np.sqrt(np.mean(quiet**2)) < 0.05 * np.sqrt(np.mean(x**2))   # 100 Hz: below the small speaker
-    ckpt = str(Path(__file__).resolve().parents[1] / "models" / "artoo.pt")
-    args = ["--checkpoint", ckpt, "--steps", "1", "--batch-size", "2", "--cache", "4", "--val-size", "2",
-            "--val-every", "1", "--workers", "0", "--quiet", "--out", str(tmp_path),
-            "--p-room", "0.5", "--rooms", "2"]
+    args = one_step_finetune(tmp_path, "--p-room", "0.5", "--rooms", "2")
     assert main(args) == 0
     val = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()][-1]["val"]
     assert "room" in val
@@ -179,7 +180,6 @@ def test_busy_channel_is_loud_and_crowded(tmp_path):
     other channels never draw it, and artoo-finetune-asr --p-busy adds a
     'busy' validation set and refuses fractions over 1."""
     from collections import Counter
-    from pathlib import Path
 
     from exporter import channel as ch
     from exporter.finetune_asr import main
@@ -198,9 +198,7 @@ def test_busy_channel_is_loud_and_crowded(tmp_path):
     assert blocks.max() / blocks.min() > 1.5
     assert "crowd" not in ch.TEXTURE_KINDS
     assert all(ch.sample_harsh_channel(rng).noise_kind != "crowd" for _ in range(300))
-    ckpt = str(Path(__file__).resolve().parents[1] / "models" / "artoo.pt")
-    args = ["--checkpoint", ckpt, "--steps", "1", "--batch-size", "2", "--cache", "4", "--val-size", "2",
-            "--val-every", "1", "--workers", "0", "--quiet", "--out", str(tmp_path), "--p-busy", "0.5"]
+    args = one_step_finetune(tmp_path, "--p-busy", "0.5")
     assert main(args) == 0
     val = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()][-1]["val"]
     assert "busy" in val
@@ -214,7 +212,6 @@ def test_loud_channel_puts_its_noise_in_one_band(tmp_path):
     channels never; artoo-finetune-asr --p-loud adds a 'loud' validation
     set, and the four fractions must fit in 1."""
     from collections import Counter
-    from pathlib import Path
 
     from exporter import channel as ch
     from exporter.finetune_asr import Batches, main
@@ -244,9 +241,7 @@ def test_loud_channel_puts_its_noise_in_one_band(tmp_path):
         ["room", "room", "harsh", "harsh", "busy", "loud", "loud", "train", "train"]
     old = Batches([], 1, 0, p_harsh=0.2, p_room=0.3, p_busy=0.1)      # no --p-loud: as before
     assert [old.channel_kind(u) for u in (0.59, 0.6, 0.99)] == ["busy", "train", "train"]
-    ckpt = str(Path(__file__).resolve().parents[1] / "models" / "artoo.pt")
-    args = ["--checkpoint", ckpt, "--steps", "1", "--batch-size", "2", "--cache", "4", "--val-size", "2",
-            "--val-every", "1", "--workers", "0", "--quiet", "--out", str(tmp_path), "--p-loud", "0.5"]
+    args = one_step_finetune(tmp_path, "--p-loud", "0.5")
     assert main(args) == 0
     val = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()][-1]["val"]
     assert "loud" in val and "busy" not in val
@@ -258,8 +253,6 @@ def test_microphone_response_tilts_and_colours(tmp_path):
     random_mic stays within the equaliser's deadband, a channel without a
     microphone is untouched, and artoo-finetune-asr --p-mic adds a 'mic'
     validation set and refuses a fraction outside [0, 1]."""
-    from pathlib import Path
-
     from exporter import channel as ch
     from exporter.finetune_asr import main
 
@@ -279,9 +272,7 @@ def test_microphone_response_tilts_and_colours(tmp_path):
     p = ch.ChannelParams(gain_db=-3.0)
     assert np.array_equal(ch.apply_channel(x, p, rng), (x * 10 ** (-3 / 20)).astype(np.float32))
     assert not np.allclose(ch.apply_channel(x, ch.random_mic(rng, ch.ChannelParams()), rng), x)
-    ckpt = str(Path(__file__).resolve().parents[1] / "models" / "artoo.pt")
-    args = ["--checkpoint", ckpt, "--steps", "1", "--batch-size", "2", "--cache", "4", "--val-size", "2",
-            "--val-every", "1", "--workers", "0", "--quiet", "--out", str(tmp_path), "--p-mic", "0.5"]
+    args = one_step_finetune(tmp_path, "--p-mic", "0.5")
     assert main(args) == 0
     val = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()][-1]["val"]
     assert "mic" in val
@@ -304,8 +295,6 @@ def test_validation_sets_draw_from_their_own_streams():
 def test_warm_started_room_cotraining_smoke(tmp_path):
     """--init takes both networks from a checkpoint; --p-room sends the waveform
     path through image-source rooms and adds the room validation row."""
-    from pathlib import Path
-
     from exporter.train import main
 
     shipped = Path(__file__).resolve().parents[1] / "models" / "artoo.pt"
