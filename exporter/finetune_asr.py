@@ -53,11 +53,12 @@ log = logging.getLogger("artoo.finetune")
 
 VAL_CHANNELS = ("train", "harsh", "rt60_1.2s", "random_ids", "doubled")
 # Validation sets spoken at another rate than the shipped chip (--fpt): name ->
-# (frames per token, channel kind).
-RATE_CHANNELS = {"fast": (3, "train"), "slow": (9, "harsh")}
+# (frames per token, channel kind). A run validates the rates within its
+# --fpt range only, and the room-kind ones with --p-room.
+RATE_CHANNELS = {"fast": (3, "train"), "slow": (9, "harsh"), "fast_room": (3, "room")}
 # Every validation set's name, in a fixed order: its index seeds the set's
-# channel draws, so no two sets share a random stream.
-VAL_SET_NAMES = VAL_CHANNELS + ("room", "busy", "loud") + tuple(RATE_CHANNELS) + ("mic",)
+# channel draws, so no two sets share a random stream (new names go last).
+VAL_SET_NAMES = VAL_CHANNELS + ("room", "busy", "loud", "fast", "slow", "mic", "fast_room")
 
 
 def validation_rng(seed: int, name: str) -> np.random.Generator:
@@ -193,7 +194,7 @@ def validation_set(cache: list, random_cache: list, doubled_cache: list, seed: i
     for name, items in (rate_caches or {}).items():
         rng = validation_rng(seed, name)
         kind = RATE_CHANNELS[name][1]
-        out[name] = [(seq, receive_window(wav, draw_channel(rng, kind), rng)) for seq, wav in items]
+        out[name] = [(seq, receive_window(wav, draw_channel(rng, kind, rooms), rng)) for seq, wav in items]
     return out
 
 
@@ -249,6 +250,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--doubled-frac", type=float, default=0.0,
                    help="fraction of the cached messages whose every symbol is repeated 2-3 "
                         "times (doubled_payloads); needed once CTC frames are shorter than a chip")
+    p.add_argument("--ema", type=float, default=0.0, metavar="DECAY",
+                   help="also keep an exponential moving average of the ASR weights (e.g. 0.999, "
+                        "about the last 1000 steps) and validate and ship that average instead of the "
+                        "last step's weights; 0 (default) = off")
     p.add_argument("--val-size", type=int, default=64)
     p.add_argument("--val-every", type=int, default=250)
     p.add_argument("--ckpt-every", type=int, default=100)
@@ -276,6 +281,23 @@ class FineTune:
     sched: torch.optim.lr_scheduler.LambdaLR
     step: int = 0
     best: float = float("inf")
+    ema: ASR | None = None     # with --ema: the averaged weights that are validated and shipped
+    ema_decay: float = 0.0
+
+    @property
+    def shipped(self) -> ASR:
+        """The receiver that validation scores and checkpoints carry as ``asr``."""
+        return self.asr if self.ema is None else self.ema
+
+
+def update_ema(ema: ASR, asr: ASR, decay: float) -> None:
+    """ema <- decay * ema + (1 - decay) * asr for the weights; buffers (the
+    BatchNorm running statistics, already averages) are copied."""
+    with torch.no_grad():
+        for e, w in zip(ema.parameters(), asr.parameters()):
+            e.lerp_(w, 1.0 - decay)
+        for e, b in zip(ema.buffers(), asr.buffers()):
+            e.copy_(b)
 
 
 def check_args(a: argparse.Namespace) -> int | None:
@@ -292,6 +314,9 @@ def check_args(a: argparse.Namespace) -> int | None:
         return 2
     if not 0 <= a.p_mic <= 1:
         print(f"artoo-finetune-asr: --p-mic must lie in [0, 1], got {a.p_mic:g}", file=sys.stderr)
+        return 2
+    if not 0 <= a.ema < 1:
+        print(f"artoo-finetune-asr: --ema must lie in [0, 1), got {a.ema:g}", file=sys.stderr)
         return 2
     return None
 
@@ -339,9 +364,14 @@ def build_optimiser(a: argparse.Namespace, asr: ASR) -> tuple[torch.optim.Optimi
 
 
 def resume(a: argparse.Namespace, run: FineTune, st: dict) -> None:
-    """Restore the ASR, optimiser, schedule, step and best score from last.pt
-    (best forgotten with --reset-best, when the validation sets changed)."""
-    run.asr.load_state_dict(st["asr"])
+    """Restore the ASR (and its average), optimiser, schedule, step and best
+    score from last.pt (best forgotten with --reset-best, when the validation
+    sets changed). With --ema, last.pt's ``asr`` is the average and the
+    training weights are ``finetune.raw_asr``."""
+    raw = st["finetune"].get("raw_asr")
+    run.asr.load_state_dict(st["asr"] if raw is None else raw)
+    if run.ema is not None:
+        run.ema.load_state_dict(st["asr"])   # a run resumed with --ema starts its average here
     run.opt.load_state_dict(st["finetune"]["opt"])
     run.sched.load_state_dict(st["finetune"]["sched"])
     run.step, run.best = st["finetune"]["step"], (float("inf") if a.reset_best else st["finetune"]["best"])
@@ -372,12 +402,15 @@ def room_banks(a: argparse.Namespace) -> tuple[list[np.ndarray] | None, list[np.
 def build_validation(a: argparse.Namespace, tts: TTS, corpus: dict, fpts: list[int],
                      val_rooms: list[np.ndarray] | None) -> dict[str, list[tuple[list[int], np.ndarray]]]:
     """The fixed validation sets (validation_set): --val-size corpus, random and
-    doubled messages, the fast/slow sets when --fpt names several rates, the
-    room set with --p-room, the busy set with --p-busy, the loud set with --p-loud, the mic set with --p-mic."""
+    doubled messages, the RATE_CHANNELS sets within the --fpt range when it
+    names several rates (fast_room also needs --p-room), the room set with
+    --p-room, the busy set with --p-busy, the loud set with --p-loud, the mic
+    set with --p-mic."""
     rates = {}
     if len(fpts) > 1:
         rates = {name: token_audio_cache(tts, corpus["val"][: a.val_size], a.seed + 3 + k, False, (f,))
-                 for k, (name, (f, _)) in enumerate(RATE_CHANNELS.items())}
+                 for k, (name, (f, kind)) in enumerate(RATE_CHANNELS.items())
+                 if min(fpts) <= f <= max(fpts) and (kind != "room" or val_rooms)}
     return validation_set(token_audio_cache(tts, corpus["val"][: a.val_size], a.seed + 1, False),
                           token_audio_cache(tts, random_payloads(a.val_size, a.seed + 1000), a.seed + 2, False),
                           token_audio_cache(tts, doubled_payloads(a.val_size, a.seed + 1000), a.seed + 5, False),
@@ -401,14 +434,18 @@ def write_checkpoint(a: argparse.Namespace, run: FineTune, path: Path, val: dict
     also the optimiser and schedule. Written to a temporary file, then renamed."""
     base = run.base
     st = copy.copy(base)
-    st["asr"] = run.asr.state_dict()
+    st["asr"] = run.shipped.state_dict()
     st["asr_cfg"] = asdict(run.asr.cfg)
     st["finetune"] = dict(step=run.step, best=run.best, of=str(a.checkpoint), base_step=base.get("step"),
                           args={k: str(v) for k, v in vars(a).items()}, val=val)
     if isinstance(base.get("finetune"), dict):   # a fine-tune of a fine-tune: keep the chain
         st["finetune"]["previous"] = {k: v for k, v in base["finetune"].items() if k not in ("opt", "sched")}
+    if a.ema:
+        st["finetune"]["ema"] = a.ema
     if resumable:   # best.pt is what ships: no optimiser state (it doubles the file)
         st["finetune"].update(opt=run.opt.state_dict(), sched=run.sched.state_dict())
+        if run.ema is not None:
+            st["finetune"]["raw_asr"] = run.asr.state_dict()
     tmp = path.with_suffix(".tmp")
     torch.save(st, tmp)
     tmp.replace(path)
@@ -427,7 +464,7 @@ def record_step(a: argparse.Namespace, run: FineTune, vset: dict, metrics: TextI
     step = run.step
     val = None
     if step % a.val_every == 0 or step == a.steps:
-        val = validate(run.asr, vset)
+        val = validate(run.shipped, vset)
         if val["mean"] < run.best:
             run.best = val["mean"]
             write_checkpoint(a, run, a.out / "best.pt", val, resumable=False)
@@ -451,13 +488,15 @@ def train_step(run: FineTune, batch: tuple) -> float:
     run.opt.step()
     run.sched.step()
     run.step += 1
+    if run.ema is not None:
+        update_ema(run.ema, run.asr, run.ema_decay)
     return loss.item()
 
 
 def train_loop(a: argparse.Namespace, run: FineTune, it: Iterator, vset: dict, metrics: TextIO) -> None:
     """From run.step to --steps; a fresh run first records the base's validation as step 0."""
     if run.step == 0:
-        v = validate(run.asr, vset)
+        v = validate(run.shipped, vset)
         metrics.write(json.dumps({"step": 0, "val": v}) + "\n")
         metrics.flush()
         log.info("step 0 val %s", v)
@@ -484,6 +523,9 @@ def main(argv: list[str] | None = None) -> int:
     if fpts is None:
         return 2
     run = FineTune(base, tts, asr, *build_optimiser(a, asr))
+    if a.ema:
+        run.ema, run.ema_decay = copy.deepcopy(asr), a.ema
+        run.ema.eval()
     if resume_st is not None:
         resume(a, run, resume_st)
 

@@ -140,7 +140,7 @@ def test_finetune_asr_across_rates_and_strides(tmp_path):
     st = torch.load(tmp_path / "last.pt", weights_only=False)
     assert st["asr_cfg"]["time_stride"] == 2
     val = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()][-1]["val"]
-    assert {"fast", "slow", "doubled"} <= set(val)
+    assert {"fast", "slow", "doubled"} <= set(val) and "fast_room" not in set(val)   # no --p-room
     args[args.index("--steps") + 1] = "3"
     no_stride = [a for i, a in enumerate(args) if a != "--time-stride" and args[i - 1] != "--time-stride"]
     assert main(no_stride + ["--resume"]) == 0
@@ -149,6 +149,12 @@ def test_finetune_asr_across_rates_and_strides(tmp_path):
     for p in doubled_payloads(20, 0):
         assert 2 <= len(p) <= 40 and any(a == b for a, b in zip(p, p[1:]))
     assert fitting_fpt(48, 9) == 6 and fitting_fpt(20, 9) == 9
+    # only the rates a run trains are validated; fast chips also through rooms with --p-room
+    rooms = one_step_finetune(tmp_path / "rooms", "--time-stride", "2", "--fpt", "3,6", "--p-room", "0.5",
+                              "--rooms", "2")
+    assert main(rooms) == 0
+    val = [json.loads(line) for line in (tmp_path / "rooms" / "metrics.jsonl").read_text().splitlines()][-1]["val"]
+    assert {"fast", "fast_room", "room"} <= set(val) and "slow" not in val
 
 
 def test_room_channel_uses_its_bank(tmp_path):
@@ -277,6 +283,37 @@ def test_microphone_response_tilts_and_colours(tmp_path):
     val = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()][-1]["val"]
     assert "mic" in val
     assert main(args[:-1] + ["1.5"]) == 2
+
+
+def test_finetune_asr_ema_validates_and_ships_the_average(tmp_path):
+    """--ema D: after one step the shipped weights are D * base + (1 - D) *
+    the trained ones (last.pt keeps the trained ones to resume from), the
+    BatchNorm statistics are the trained ones, and D outside [0, 1) is refused."""
+    from exporter.finetune_asr import main
+
+    args = one_step_finetune(tmp_path, "--ema", "0.75")
+    assert main(args) == 0
+    base = torch.load(SHIPPED_CKPT, weights_only=False)["asr"]
+    last = torch.load(tmp_path / "last.pt", weights_only=False)
+    raw, avg = last["finetune"]["raw_asr"], last["asr"]
+    assert last["finetune"]["ema"] == 0.75
+    moved = [k for k in base if base[k].is_floating_point() and not torch.equal(raw[k], base[k])]
+    assert moved
+    for k in moved:
+        if "running_" in k:
+            assert torch.equal(avg[k], raw[k])
+        else:
+            assert torch.allclose(avg[k], 0.75 * base[k] + 0.25 * raw[k], atol=1e-6)
+    best = torch.load(tmp_path / "best.pt", weights_only=False)
+    assert "raw_asr" not in best["finetune"]
+    args[args.index("--steps") + 1] = "2"
+    assert main(args + ["--resume"]) == 0
+    again = torch.load(tmp_path / "last.pt", weights_only=False)
+    assert again["finetune"]["step"] == 2
+    k = next(k for k in moved if "running_" not in k)
+    w2 = again["finetune"]["raw_asr"][k]
+    assert torch.allclose(again["asr"][k], 0.75 * avg[k] + 0.25 * w2, atol=1e-6)
+    assert main(args[:-2] + ["--ema", "1"]) == 2
 
 
 def test_validation_sets_draw_from_their_own_streams():
