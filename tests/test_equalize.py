@@ -74,13 +74,14 @@ def test_ordinary_windows_are_left_exactly_alone(tts_windows):
 
 
 @needs_models
-@pytest.mark.parametrize("db", [-12.0, 12.0])
+@pytest.mark.parametrize("db", [-12.0, 14.0])
 def test_a_strongly_tilted_message_is_read_only_with_the_equaliser(tts_windows, db):
-    """An extreme mount (+-12 dB/octave) at 20 dB white noise: the equaliser
-    reads all four messages, the receiver alone fewer. (Stage 6 alone read at
-    most 1 of 4; stage 7, trained on microphone tilts within +-3 dB/octave,
-    reads 2 at -12 and 3 at +12. Past +-12 the equaliser's 15 dB cap is
-    reached and it no longer reads every message.)"""
+    """An extreme mount (-12 or +14 dB/octave) at 20 dB white noise: the
+    equaliser reads all four messages, the receiver alone fewer. (Stage 6
+    alone read at most 1 of 4 at +-12; stage 7, trained on microphone tilts
+    within +-3 dB/octave, 2 at -12 and 3 at +12; stage 8 0 at -12 but all 4
+    at +12 and +13, 3 at +14, so the rising side is tested at +14. At -14 the
+    equaliser's 15 dB cap is reached and it no longer reads every message.)"""
     from edge_runtime import Receiver
     from exporter import channel as ch
 

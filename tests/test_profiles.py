@@ -207,9 +207,10 @@ def test_coherent_mean_aligns_copies_to_the_sample():
 
 @needs_models
 @pytest.mark.parametrize("seed", [0, 1])
-def test_robust_is_delivered_once_from_its_copies_at_minus_11_db(seed):
-    """At -11 dB (mixed noise) no single copy decodes; the receiver averages
-    the failed copies and delivers the message once."""
+def test_robust_is_delivered_once_from_its_copies_at_minus_12_db(seed):
+    """At -12 dB (mixed noise) no single copy decodes; the receiver averages
+    the failed copies and delivers the message once. (At -11 dB, the stage-8
+    receiver reads one copy of seed 1 alone.)"""
     from edge_runtime import Receiver, Transmitter
     from edge_runtime.inference import ModelBundle
     from exporter import channel as ch
@@ -220,7 +221,7 @@ def test_robust_is_delivered_once_from_its_copies_at_minus_11_db(seed):
         tx = Transmitter(bundle=bundle, profile=name, sender=5, seq_store=SeqStore(persist=False, start=0))
         wav = np.concatenate([silence(0.5), tx.synthesize("<GOTO> bay 3"), silence(1.5)])
         noise = ch.colored_noise(len(wav), "mixed", np.random.default_rng(seed))
-        x = (wav + noise * np.float32(np.sqrt(ch.active_power(wav) / 10 ** (-11 / 10)))).astype(np.float32)
+        x = (wav + noise * np.float32(np.sqrt(ch.active_power(wav) / 10 ** (-12 / 10)))).astype(np.float32)
         rx = Receiver(bundle=bundle)
         got[name] = ([m.text for m in feed_all(rx, x) if m.valid], rx.stats["combined"])
     assert got["normal"] == ([], 0)
