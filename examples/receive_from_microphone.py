@@ -18,10 +18,11 @@ p.add_argument("--id", type=int, help="this robot's id: only messages to it (or 
 args = p.parse_args()
 
 rx = Receiver(my_id=args.id)                   # the ONNX models: models/ or $ARTOO_MODELS
-print(f"listening on {args.device or 'the default input'} (Ctrl-C to stop)", file=sys.stderr)
 try:
     with Microphone(args.device, rx.sample_rate) as mic:
-        for x in mic:                          # 0.1 s chunks of float32 audio, or a Gap
+        for i, x in enumerate(mic):            # 0.1 s chunks of float32 audio, or a Gap
+            if i == 0:                         # said once audio flows, not when the device opens
+                print(f"listening on {args.device or 'the default input'} (Ctrl-C to stop)", file=sys.stderr)
             for msg in x.apply(rx) if isinstance(x, Gap) else rx.feed(x):
                 if msg.valid and msg.ack is None:   # not a failed one, nor a link ACK
                     print(msg.text, flush=True)

@@ -62,9 +62,11 @@ def test_send_and_receive_on_the_loopback(loopback):
                 heard.set()
 
     try:
-        assert "listening on monitor" in rx.stderr.readline()     # the models are loaded
+        # said once the first block has arrived (a PulseAudio monitor delivers
+        # it late, later still on a loaded machine), so nothing sent is missed
+        assert "listening on monitor" in rx.stderr.readline()
         threading.Thread(target=read, daemon=True).start()
-        time.sleep(2.0)              # a PulseAudio monitor delivers its first block late
+        time.sleep(0.5)
         r = py(str(EXAMPLES / "send.py"), "--device", "sink", text)
         assert r.returncode == 0, r.stderr
         assert heard.wait(20), (lines, rx.poll())
