@@ -428,6 +428,11 @@ def batch_stream(a: argparse.Namespace, cache: list, rooms: list[np.ndarray] | N
 
 
 # ----------------------------------------------------------------------------- checkpoints and metrics
+# What only a resumable last.pt carries (optimiser, schedule, --ema's trained
+# weights): never copied into the chain of a later run, where it would only
+# grow the file (raw_asr alone is a whole receiver).
+RUN_STATE = ("opt", "sched", "raw_asr")
+
 def write_checkpoint(a: argparse.Namespace, run: FineTune, path: Path, val: dict | None, resumable: bool) -> None:
     """A complete checkpoint for artoo-export: the base with the adapted ASR and
     the run's record (the chain of earlier fine-tunes kept); with ``resumable``
@@ -439,7 +444,7 @@ def write_checkpoint(a: argparse.Namespace, run: FineTune, path: Path, val: dict
     st["finetune"] = dict(step=run.step, best=run.best, of=str(a.checkpoint), base_step=base.get("step"),
                           args={k: str(v) for k, v in vars(a).items()}, val=val)
     if isinstance(base.get("finetune"), dict):   # a fine-tune of a fine-tune: keep the chain
-        st["finetune"]["previous"] = {k: v for k, v in base["finetune"].items() if k not in ("opt", "sched")}
+        st["finetune"]["previous"] = {k: v for k, v in base["finetune"].items() if k not in RUN_STATE}
     if a.ema:
         st["finetune"]["ema"] = a.ema
     if resumable:   # best.pt is what ships: no optimiser state (it doubles the file)

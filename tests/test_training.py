@@ -314,6 +314,12 @@ def test_finetune_asr_ema_validates_and_ships_the_average(tmp_path):
     w2 = again["finetune"]["raw_asr"][k]
     assert torch.allclose(again["asr"][k], 0.75 * avg[k] + 0.25 * w2, atol=1e-6)
     assert main(args[:-2] + ["--ema", "1"]) == 2
+    # A run from that last.pt keeps the record, not the resumable state, in its chain.
+    chained = one_step_finetune(tmp_path / "next", "--checkpoint", str(tmp_path / "last.pt"))
+    assert main(chained) == 0
+    previous = torch.load(tmp_path / "next" / "last.pt", weights_only=False)["finetune"]["previous"]
+    assert previous["step"] == 2 and previous["ema"] == 0.75
+    assert not {"opt", "sched", "raw_asr"} & set(previous)
 
 
 def test_validation_sets_draw_from_their_own_streams():
