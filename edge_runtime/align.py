@@ -35,6 +35,13 @@ labels only, which is proportionally cheaper.
 Cost: O(T * n * V) time, T * n * V bytes of backpointers (0.5 MB for
 T=100, n=40, V=128).
 
+:func:`slot_read` is the other way round: it ignores the CTC collapse and
+reads one token per chip slot of a grid fixed by the chip length. The
+transmitter speaks every token for exactly one chip, so token ``i`` is
+centred ``i`` chips after the first; at low SNR the greedy path drops and
+invents tokens (deletions shift every later symbol, which Reed-Solomon sees
+as a burst of errors), but the grid keeps every symbol in its place.
+
 numpy + stdlib only.
 """
 from __future__ import annotations
@@ -43,7 +50,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Alignment", "constrained_path", "greedy_runs", "log_softmax", "BLANK"]
+__all__ = ["Alignment", "constrained_path", "greedy_runs", "log_softmax", "slot_anchor", "slot_read", "BLANK"]
 
 BLANK = 0
 _NEG = np.float32(-np.inf)
@@ -216,3 +223,57 @@ def greedy_runs(logp: np.ndarray) -> tuple[list[int], np.ndarray, np.ndarray]:
     keep = best[starts] != BLANK
     return (best[starts][keep].tolist(), starts[keep].astype(np.intp),
             ends[keep].astype(np.intp))
+
+
+# slot_read: a frame d frames off a slot's centre scores d^2 * this less,
+# so a token is read from its own slot unless a neighbour's frame is far
+# more certain. Chosen on -10 dB reads (2 for 1.5 frames a chip); 1 and 4
+# rescued the same reads.
+SLOT_SHARPNESS = 2.0
+SLOT_REACH = 2          # frames either side of a slot's centre that may vote
+
+
+def slot_anchor(peaks: np.ndarray, period: float, first: int = 10) -> float | None:
+    """The frame of slot 0: the grid phase that puts the most of the first
+    greedy token peaks on slot centres (each peak counts its distance to the
+    nearest centre, capped at half a slot, so a lost or invented token
+    between them shifts no later peak off the grid), taking the slot nearest
+    the first peak as slot 0. None without peaks."""
+    p = np.asarray(peaks, np.float64)[:first]
+    if p.size == 0 or period <= 0:
+        return None
+    cand = p[0] + period * (np.arange(16) / 16.0 - 0.5)            # (16,) phases
+    d = p[None, :] - cand[:, None]
+    resid = np.abs(d - period * np.round(d / period))
+    cost = np.minimum(resid, period / 2).sum(axis=1) + 1e-6 * np.abs(cand - p[0])
+    return float(cand[int(np.argmin(cost))])
+
+
+def slot_read(logp: np.ndarray, anchor: float, period: float,
+              allowed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """One token per chip slot: slot ``i`` is centred on frame
+    ``anchor + i * period``, for i = 0, 1, ... while the centre lies inside
+    ``logp`` (T, V). Returns (tokens, margins): each slot's best allowed
+    non-blank label, scored by its best frame within SLOT_REACH of the centre
+    less SLOT_SHARPNESS x the squared distance, and that score less the
+    runner-up's (low = erase first; -inf for a slot with no frame in reach).
+    Empty arrays when slot 0's centre is outside ``logp``."""
+    lp = np.asarray(logp, np.float32)
+    T, V = lp.shape
+    if period <= 0 or T == 0 or V < 3 or not -0.5 <= anchor < T - 0.5:
+        return np.zeros(0, np.intp), np.zeros(0, np.float32)
+    n = int(np.floor((T - 0.5 - anchor) / period)) + 1
+    centre = anchor + period * np.arange(n)
+    near = np.rint(centre)[:, None].astype(np.intp) + np.arange(-SLOT_REACH, SLOT_REACH + 1)[None, :]
+    inside = (near >= 0) & (near < T)
+    frames = np.clip(near, 0, T - 1)
+    pen = np.where(inside, -SLOT_SHARPNESS * (frames - centre[:, None]) ** 2, -np.inf).astype(np.float32)
+    score = (lp[frames] + pen[:, :, None]).max(axis=1)           # (slots, V)
+    score[:, BLANK] = -np.inf
+    if allowed is not None:
+        score[:, ~np.asarray(allowed, bool)] = -np.inf
+    order = np.argsort(-score, axis=1, kind="stable")[:, :2]
+    top = np.take_along_axis(score, order, axis=1)
+    with np.errstate(invalid="ignore"):
+        margin = np.where(np.isfinite(top[:, 0]), top[:, 0] - top[:, 1], -np.inf).astype(np.float32)
+    return order[:, 0].astype(np.intp), margin

@@ -65,9 +65,11 @@ divides that by about 128 / n. The receiver's whole schedule per detection
 to 3 final windows, 3 combined ones (a failed copy averaged with each of
 the two newest earlier failed ones, and with both) and 1 second opinion (the
 first final window with the other late-tail choice), plus every shorter
-codeword prefix of each, and last the words of length m +- 2 short of the
-full radius) sums to 9.4e-7 wrong-valid segments per detection, under the
-1e-6 target, before the structural
+codeword prefix of each, then the words of length m +- 2 short of the
+full radius, and last the slot words of each read (one symbol per chip
+slot, every codeword length, never at the SLOT_SKIP largest erasure counts:
+1.8e-9 per chip length the bundle reads) sums to 9.4e-7 wrong-valid
+segments per detection, under the 1e-6 target, before the structural
 checks (header digit ranges: 1/8; speakable parity; dest filter) that reject
 most of the remaining words. A segmented message additionally needs its
 CRC-16 (2^-16) over the reassembled message; an authenticated one its tag
@@ -145,6 +147,13 @@ WIDE_CANDIDATES = 2       # words per length m +- 2
 COMBINE_WINDOWS = 2       # earlier failed detections a failed one is combined with (receiver._combine)
 COMBINED_READS = 3        # ... each alone, then both together: full-schedule reads per failed detection
 SECOND_OPINIONS = 1       # full-schedule reads of a failed final window with the other late-tail choice (receiver._second_opinion)
+# Slot words (align.slot_read: one symbol per chip slot, every codeword
+# length that fits the window), the very last candidates of a read, tried
+# without the SLOT_SKIP largest erasure counts: those carry almost all of a
+# candidate's acceptance of a random word (128^-4 at e = c), and the slot
+# words' rescues on -10 dB reads came at the small ones (41 of 96 failed
+# level-3 reads either way). Per chip length a bundle reads: 1.8e-9.
+SLOT_SKIP = 3
 
 
 class FrameError(ValueError):
@@ -206,6 +215,12 @@ def wide_erasure_steps(c: int) -> list[int]:
     return erasure_steps(c)[1:]
 
 
+def slot_erasure_steps(c: int) -> list[int]:
+    """Erasure counts for the slot words: :func:`erasure_steps` without the
+    SLOT_SKIP largest."""
+    return erasure_steps(c)[SLOT_SKIP:]
+
+
 def max_payload(level: int, *, segmented: bool = False, last: bool = True,
                 auth: bool = False, max_tokens: int = MAX_SEGMENT_TOKENS) -> int:
     """Payload tokens that fit in one segment of this kind, ``max_tokens``
@@ -239,19 +254,25 @@ def worst_candidate_bound() -> float:
     return worst
 
 
-def false_accept_bound(levels: Sequence[int] = LEVELS) -> float:
+def false_accept_bound(levels: Sequence[int] = LEVELS, slot_chips: int = 1) -> float:
     """Design bound on wrong-valid segments per detection (union bound over
     the receiver's whole candidate schedule, each (level, length) at its
-    worst codeword length)."""
+    worst codeword length). ``slot_chips``: the chip lengths the receiver
+    reads slot words at (one per distinct chip of the bundle's profiles)."""
     total = 0.0
+    reads = FINAL_WINDOWS + COMBINED_READS + SECOND_OPINIONS
     for lv in levels:
+        # slot words: every codeword length, each at its own size
+        total += reads * slot_chips * sum(
+            ball_fraction(n, parity_symbols(lv, d), correction_symbols(lv, d), e)
+            for n, d in DATA_LENGTH[lv].items()
+            for e in slot_erasure_steps(correction_symbols(lv, d)))
         worst_early = worst_final = worst_wide = 0.0
         for n, d in DATA_LENGTH[lv].items():
             r, c = parity_symbols(lv, d), correction_symbols(lv, d)
             worst_early = max(worst_early, ball_fraction(n, r, c, 0))
             worst_final = max(worst_final, sum(ball_fraction(n, r, c, e) for e in erasure_steps(c)))
             worst_wide = max(worst_wide, sum(ball_fraction(n, r, c, e) for e in wide_erasure_steps(c)))
-        reads = FINAL_WINDOWS + COMBINED_READS + SECOND_OPINIONS
         total += EARLY_ATTEMPTS * worst_early
         words = 1 + (len(LENGTH_OFFSETS) - 1) * LENGTH_CANDIDATES
         total += reads * words * worst_final

@@ -55,6 +55,7 @@ from .auth import Key, ReplayGuard
 from .config import AUDIO, FRAME, FrameConfig
 from .expect import Expected, match as match_expected
 from .mel import logmel, normalize_rms
+from .profiles import PROFILES
 from .preamble import DEFAULT_BLOCK, DEFAULT_THRESHOLD, MIN_SPACING_S, PreambleScanner, chirp
 
 log = logging.getLogger(__name__)
@@ -308,7 +309,8 @@ class Receiver:
     omitted the ONNX models are loaded from ``models_dir``.
 
     ``stats``: detections, decodes, segments (valid), valid (messages),
-    invalid, recovered (segments saved by the CRC list search), overflows,
+    invalid, recovered (segments saved by the CRC list search), slot_words
+    (segments only the slot words decoded), overflows,
     skipped_samples, late (detections whose audio had already left the
     buffer: should stay 0).
     """
@@ -354,6 +356,11 @@ class Receiver:
             raise ValueError(f"levels must be a non-empty subset of {framing.LEVELS}, got {levels}")
         # the default level first: most traffic uses it
         self.levels = tuple(sorted(dict.fromkeys(lv), key=lambda x: x != framing.DEFAULT_LEVEL))
+        # Slot words (_slot_words): one grid per distinct chip (mel frames a
+        # token) of the profiles this bundle's ASR reads; a stand-in without
+        # the list reads normal's.
+        names = getattr(bundle, "profiles", None) or ("normal",)
+        self.slot_fpts = tuple(sorted({PROFILES[n].frames_per_token for n in names if n in PROFILES}))
         # ASR input cap (after undoing drift): the model window plus the tail
         self.max_model_samples = self.frame.max_tts_frames * HOP + int(round(self.frame.tail_s * SR))
         self.latency = report_latency_samples(self.frame)
@@ -362,7 +369,7 @@ class Receiver:
         self.stats = dict(detections=0, decodes=0, segments=0, valid=0, invalid=0,
                           recovered=0, corrected=0, not_for_us=0, refused=0, duplicates=0,
                           acks=0, own=0, combined=0, equalized=0, dereverberated=0, matched=0, overflows=0, skipped_samples=0,
-                          late=0, stale_combined=0, inside=0, second_opinion=0)
+                          late=0, stale_combined=0, inside=0, second_opinion=0, slot_words=0)
         # per sender: (chirp sample, seq) of its latest data frame heard (_superseded)
         self._heard_data: dict[int, tuple[int, int]] = {}
         self._buf = np.zeros(0, np.float32)
@@ -960,18 +967,31 @@ class Receiver:
         span_toks, span_post = tokens[lo:hi], post[lo:hi]
         end = start + int(round((int(last[hi - 1]) + 1) * frame_len)) if hi > lo else end
         body = tokens[b0:b1]
-        seg = self._decode_span(lp, body, peak[b0:b1], f0, f1, full, p.memo)
+        periods = self._slot_periods(lp.shape[0], n_real, p.drift) if full else ()
+        seg = self._decode_span(lp, body, peak[b0:b1], f0, f1, full, p.memo, periods)
         return _Attempt(span_toks, span_post, seg, end, n, **extra)
 
+    def _slot_periods(self, frames: int, n_real: int, drift: float) -> tuple[float, ...]:
+        """CTC frames per chip for each of ``slot_fpts``, in a window of
+        ``n_real`` receiver samples read as ``frames`` CTC frames: the ASR's
+        time stride is the window's mel frames per CTC frame, rounded (4, or
+        2 for a multi-rate receiver); drift was undone before the ASR."""
+        if frames < 4:
+            return ()
+        stride = max(1, int(round(n_real / (1.0 + drift) / HOP / frames)))
+        return tuple(f / stride for f in self.slot_fpts)
+
     def _decode_span(self, lp: np.ndarray, body: list[int], peak: np.ndarray, f0: int, f1: int,
-                     full: bool, memo: dict | None = None) -> framing.Segment | None:
+                     full: bool, memo: dict | None = None,
+                     periods: Sequence[float] = ()) -> framing.Segment | None:
         """Candidate words for one span, in order (all counted by
         framing.false_accept_bound): the greedy body at every level; then, if
         ``full``, for every level the greedy body and the words of length
         m - 1 and m + 1 of :func:`_length_candidates`, each with c, c - 2,
         ... erasures of the least certain symbols (framing.erasure_steps);
-        then every shorter codeword prefix; last the words of length m - 2
-        and m + 2, short of the full radius (framing.wide_erasure_steps)."""
+        then every shorter codeword prefix; then the words of length m - 2
+        and m + 2, short of the full radius (framing.wide_erasure_steps);
+        last the slot words at each chip of ``periods`` (_slot_words)."""
         memo = {} if memo is None else memo
 
         def decode(word: list[int], lv: int, era: tuple[int, ...] = ()) -> framing.Segment | None:
@@ -1023,12 +1043,43 @@ class Receiver:
                 seg = decode(body[:n], lv)
                 if seg is not None:
                     return seg
-        # Two tokens lost or gained: last, so that every word above is read
-        # as before, and short of the full radius (framing.wide_erasure_steps).
+        # Two tokens lost or gained: after every word above, so that those are
+        # read as before, and short of the full radius (framing.wide_erasure_steps).
         # Both misses of the shipped receiver on 1000 clean random payloads
         # (random_payloads.py, seed 5) decode this way: a tripled <ACK> read
         # once, and the last two symbols dropped.
-        return lengths(framing.WIDE_OFFSETS, framing.wide_erasure_steps)
+        seg = lengths(framing.WIDE_OFFSETS, framing.wide_erasure_steps)
+        if seg is not None:
+            return seg
+        return self._slot_words(lp, peak, periods, decode)
+
+    def _slot_words(self, lp: np.ndarray, peak: np.ndarray, periods: Sequence[float],
+                    decode: Callable[..., framing.Segment | None]) -> framing.Segment | None:
+        """The words of align.slot_read: one symbol per chip slot, anchored on
+        the first greedy tokens, cut at every codeword length of every level,
+        with framing.slot_erasure_steps erasures of the least certain slots.
+        At -10 dB the greedy path loses and invents tokens mid-word and reads
+        noise after a missed EOS; each lost token shifts every later symbol,
+        so a word within the code's radius symbol by symbol fails as a
+        sequence. On 60 messages at --fec 3 (seed 0), slot words decoded 41
+        of the 96 reads that every other candidate failed, none wrongly."""
+        for period in periods:
+            anchor = align.slot_anchor(peak, period)
+            if anchor is None:
+                continue
+            toks, marg = align.slot_read(lp, anchor, period, allowed=_SPEAKABLE_MASK)
+            for lv in self.levels:
+                for n, d in framing.DATA_LENGTH[lv].items():
+                    if n > len(toks):
+                        continue
+                    word = toks[:n].tolist()
+                    order = np.argsort(marg[:n], kind="stable")
+                    for e in framing.slot_erasure_steps(framing.correction_symbols(lv, d)):
+                        seg = decode(word, lv, tuple(sorted(order[:e].tolist())))
+                        if seg is not None:
+                            self.stats["slot_words"] += 1
+                            return seg
+        return None
 
     def _snr_db(self, p: _Pending, end: int) -> float | None:
         if p.noise_power is None or p.noise_power <= 1e-12:

@@ -8,6 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from edge_runtime import align
 from edge_runtime.align import Alignment, constrained_path, greedy_runs
 
 V = 128
@@ -253,3 +254,48 @@ def test_bad_shapes():
         constrained_path(np.zeros(5, np.float32), 1)
     with pytest.raises(ValueError):
         constrained_path(np.zeros((4, V), np.float32), 1, np.ones(V - 1, bool))
+
+
+def _grid_logp(tokens: list[int], period: float, lost: set[int] = frozenset(), V: int = 16) -> np.ndarray:
+    """Log-posteriors of ``tokens`` spoken one per ``period`` frames: each
+    token wins the frame nearest its slot centre, blank wins the rest; a
+    token in ``lost`` is only the runner-up under blank (a CTC deletion)."""
+    T = int(np.ceil(period * len(tokens))) + 1
+    lp = np.full((T, V), -9.0, np.float32)
+    lp[:, 0] = 0.0
+    for i, tok in enumerate(tokens):
+        t = int(round(period * i))
+        if i in lost:
+            lp[t, tok] = -1.0
+        else:
+            lp[t, 0], lp[t, tok] = -9.0, 0.0
+    return lp
+
+
+@pytest.mark.parametrize("period", [1.5, 3.0])
+def test_slot_read_keeps_every_symbol_in_its_slot(period):
+    """A token the greedy path loses (blank wins its frame) is still read from
+    its slot, so the symbols after it do not shift; slot_anchor finds slot 0
+    from the first peaks even when one of them is misplaced."""
+    toks = [3, 4, 5, 8, 6, 7, 3, 9, 10, 11, 12, 2]
+    lp = _grid_logp(toks, period, lost={4, 5})
+    greedy, _, _ = align.greedy_runs(lp)
+    assert len(greedy) == len(toks) - 2
+    got, margin = align.slot_read(lp, 0.0, period)
+    assert got[: len(toks)].tolist() == toks
+    assert np.all(margin[[4, 5]] < margin[[0, 1]])       # the lost ones are the least certain
+    peaks = np.round(period * np.arange(6)).astype(int)
+    peaks[2] += 1
+    assert align.slot_anchor(peaks, period) == pytest.approx(0.0, abs=0.5)
+    assert align.slot_anchor(np.zeros(0), period) is None
+
+
+def test_slot_read_edges():
+    lp = _grid_logp([3, 4, 5], 1.5)
+    allowed = np.zeros(16, bool)
+    allowed[[4, 5]] = True
+    got, _ = align.slot_read(lp, 0.0, 1.5, allowed=allowed)
+    assert 3 not in got.tolist() and 0 not in got.tolist()  # never blank, never a masked label
+    assert align.slot_read(lp, float(lp.shape[0]), 1.5)[0].size == 0
+    assert align.slot_read(lp, -3.0, 1.5)[0].size == 0
+    assert align.slot_read(lp, 0.0, 0.0)[0].size == 0

@@ -377,3 +377,73 @@ def test_length_candidates_have_the_asked_length(seed):
             assert all(t in framing.SPEAKABLE for t in word)
             if k > 0 and np.isinf(wm).sum() == k:          # the gap words: fillers erased
                 assert [t for t, x in zip(word, wm) if np.isfinite(x)] == body
+
+
+def _grid_span(word: list[int], lost: set[int], junk: int, period: float = 1.5, seed: int = 0):
+    """Frame log-posteriors of ``word`` spoken one token per ``period`` CTC
+    frames (60 ms chips at 40 ms frames), the tokens in ``lost`` read as blank
+    (runner-up underneath), then ``junk`` spurious tokens where the EOS
+    should be (noise read after a missed EOS). Returns (lp, body, peaks)."""
+    rng = np.random.default_rng(seed)
+    n = len(word) + junk
+    T = int(np.ceil(period * n)) + 2
+    lp = np.full((T, VOCAB_SIZE), -12.0, np.float32)
+    lp[:, BLANK] = 0.0
+    toks = list(word) + rng.choice(framing.SPEAKABLE, junk).tolist()
+    body, peak = [], []
+    for i, tok in enumerate(toks):
+        t = int(round(period * i))
+        lp[t, rng.choice(framing.SPEAKABLE)] = -rng.uniform(3.0, 8.0)     # a runner-up
+        if i in lost:
+            lp[t, tok] = -1.0
+            continue
+        lp[t, BLANK], lp[t, tok] = -12.0, 0.0
+        body.append(tok)
+        peak.append(t)
+    lp = lp - np.log(np.exp(lp).sum(1, keepdims=True))
+    return lp, body, np.asarray(peak)
+
+
+@pytest.mark.parametrize("lost, junk", [({9, 20, 31}, 5), ({3, 12}, 9), ({15, 16, 17, 18}, 0)])
+def test_slot_words_recover_what_the_greedy_schedule_cannot(lost, junk):
+    """Tokens lost mid-word and noise read after a missed EOS shift every
+    later symbol of the greedy body; no greedy, length or prefix candidate
+    decodes, and the slot words (one symbol per chip slot) do."""
+    from edge_runtime.receiver import Receiver
+
+    ids = vocab.encode("<GOTO> dock 7b, bay 12 ok")
+    word = framing.frame_message(ids, 3, sender=5).segments[0][1:-1]
+    lp, body, peak = _grid_span(word, lost, junk)
+    rx = Receiver(bundle=object())
+    assert rx._decode_span(lp, body, peak, 0, lp.shape[0], True) is None
+    got = rx._decode_span(lp, body, peak, 0, lp.shape[0], True, {}, (1.5,))
+    assert got is not None and list(got.payload) == ids and got.sender == 5
+    assert rx.stats["slot_words"] == 1
+    # the grid must be the chip's: at another period the same span fails
+    assert Receiver(bundle=object())._decode_span(lp, body, peak, 0, lp.shape[0], True, {}, (2.0,)) is None
+
+
+def test_slot_periods_follow_the_bundle_and_the_stride():
+    """One grid per distinct chip of the bundle's profiles, in CTC frames: a
+    stride-4 receiver reads 60 ms chips at 1.5 frames, a stride-2 multi-rate
+    one 60 and 30 ms chips at 3.0 and 1.5; drift was undone before the ASR."""
+    from edge_runtime.receiver import Receiver
+
+    class Stub:
+        profiles = ("fast", "normal", "robust")
+
+    assert Receiver(bundle=object())._slot_periods(76, 48000, 0.0) == (1.5,)
+    assert Receiver(bundle=object())._slot_periods(76, 48960, 0.02) == (1.5,)
+    assert Receiver(bundle=Stub())._slot_periods(151, 48000, 0.0) == (1.5, 3.0)
+    assert Receiver(bundle=object())._slot_periods(3, 1600, 0.0) == ()
+
+
+def test_slot_words_are_counted_in_the_budget():
+    """Slot words cost 1-3e-9 per chip and never use the three largest
+    erasure counts (the budget's dominant terms); the whole budget stays
+    under 1e-6 for a bundle with two chips."""
+    one, none, two = (framing.false_accept_bound(slot_chips=k) for k in (1, 0, 2))
+    assert 1e-9 < one - none < 3e-9 and two - one == pytest.approx(one - none)
+    assert two <= 1e-6
+    for c in range(1, 30):
+        assert not set(framing.erasure_steps(c)[:3]) & set(framing.slot_erasure_steps(c))
