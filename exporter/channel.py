@@ -384,6 +384,28 @@ def sample_busy_channel(rng: np.random.Generator, mix: dict[str, float] | None =
     return p
 
 
+# sample_low_channel's noise: kind -> probability (the rows where the link
+# fails first: broadband mixtures and talkers far above the message).
+LOW_NOISE = {"mixed": 0.5, "babble": 0.25, "pink": 0.15, "white": 0.1}
+
+
+def sample_low_channel(rng: np.random.Generator) -> ChannelParams:
+    """Noise louder than the message: -13..-4 dB of LOW_NOISE, a mild room
+    (20 %), drift (40 %), speaker EQ (50 %). The other channels put under 5 %
+    of their items below -5 dB, where the default profile loses half its
+    messages. No measured data is used here."""
+    p = ChannelParams(gain_db=float(rng.uniform(-12, 6)))
+    if rng.random() < 0.5:
+        p.eq = random_eq(rng)
+    if rng.random() < 0.2:
+        p.rt60, p.drr_db, p.room = float(rng.uniform(0.2, 0.8)), float(rng.uniform(0, 10)), True
+    if rng.random() < 0.4:
+        p.drift = float(rng.uniform(-0.02, 0.02))
+    p.noise_kind = str(rng.choice(list(LOW_NOISE), p=list(LOW_NOISE.values())))
+    p.snr_db = float(rng.uniform(-13, -4))
+    return p
+
+
 def shoebox_bank(n: int, seed: int, rt60: tuple[float, float] = (0.2, 1.5),
                  distance_m: tuple[float, float] = (0.5, 5.0), progress: bool = False) -> list[np.ndarray]:
     """n shoebox_rir responses, RT60 log-uniform and distance uniform in the

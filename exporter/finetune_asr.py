@@ -14,6 +14,7 @@ channel.sample_harsh_channel (room_rir up to RT60 2.5 s, synthetic noise
 textures), and with ``--p-room`` from channel.sample_room_channel
 (image-source shoeboxes 0.5-5 m, a small speaker, noise down to -10 dB),
 ``--p-busy``/``--p-loud`` from the busy-place channels (sample_busy_channel),
+``--p-low`` from noise louder than the message (sample_low_channel),
 and with ``--p-mic`` any item also through a microphone (channel.random_mic),
 cut and normalised as the receiver does (data.receive_window).
 
@@ -58,7 +59,7 @@ VAL_CHANNELS = ("train", "harsh", "rt60_1.2s", "random_ids", "doubled")
 RATE_CHANNELS = {"fast": (3, "train"), "slow": (9, "harsh"), "fast_room": (3, "room")}
 # Every validation set's name, in a fixed order: its index seeds the set's
 # channel draws, so no two sets share a random stream (new names go last).
-VAL_SET_NAMES = VAL_CHANNELS + ("room", "busy", "loud", "fast", "slow", "mic", "fast_room")
+VAL_SET_NAMES = VAL_CHANNELS + ("room", "busy", "loud", "fast", "slow", "mic", "fast_room", "low")
 
 
 def validation_rng(seed: int, name: str) -> np.random.Generator:
@@ -128,6 +129,8 @@ def draw_channel(rng: np.random.Generator, kind: str, rooms: list[np.ndarray] | 
         return ch.sample_busy_channel(rng)
     if kind == "loud":
         return ch.sample_busy_channel(rng, ch.LOUD_NOISE)
+    if kind == "low":
+        return ch.sample_low_channel(rng)
     if kind == "mic":       # validation: the room channel, every item through a microphone
         return ch.random_mic(rng, ch.sample_room_channel(rng, rooms or []))
     if kind.startswith("rt60_"):
@@ -140,16 +143,17 @@ class Batches(torch.utils.data.IterableDataset):
 
     def __init__(self, cache: list, batch: int, seed: int, p_harsh: float,
                  p_room: float = 0.0, rooms: list[np.ndarray] | None = None, p_busy: float = 0.0,
-                 p_loud: float = 0.0, p_mic: float = 0.0):
+                 p_loud: float = 0.0, p_mic: float = 0.0, p_low: float = 0.0):
         self.cache, self.batch, self.seed, self.p_harsh = cache, batch, seed, p_harsh
         self.p_room, self.rooms, self.p_busy, self.p_loud = p_room, rooms or [], p_busy, p_loud
-        self.p_mic = p_mic
+        self.p_mic, self.p_low = p_mic, p_low
 
     def channel_kind(self, u: float) -> str:
-        """The channel of an item drawn with u ~ U[0, 1): room, harsh, busy and
-        loud in turn take their fractions, the co-training channel the rest."""
-        edges = np.cumsum([self.p_room, self.p_harsh, self.p_busy, self.p_loud])
-        return ("room", "harsh", "busy", "loud", "train")[int(np.searchsorted(edges, u, side="right"))]
+        """The channel of an item drawn with u ~ U[0, 1): room, harsh, busy,
+        loud and low in turn take their fractions, the co-training channel the
+        rest (low last, so that runs without it draw as before)."""
+        edges = np.cumsum([self.p_room, self.p_harsh, self.p_busy, self.p_loud, self.p_low])
+        return ("room", "harsh", "busy", "loud", "low", "train")[int(np.searchsorted(edges, u, side="right"))]
 
     def __iter__(self):
         torch.set_num_threads(1)
@@ -176,7 +180,8 @@ class Batches(torch.utils.data.IterableDataset):
 def validation_set(cache: list, random_cache: list, doubled_cache: list, seed: int = 11,
                    rate_caches: dict | None = None,
                    rooms: list[np.ndarray] | None = None,
-                   busy: bool = False, loud: bool = False, mic: bool = False) -> dict[str, list[tuple[list[int], np.ndarray]]]:
+                   busy: bool = False, loud: bool = False, mic: bool = False,
+                   low: bool = False) -> dict[str, list[tuple[list[int], np.ndarray]]]:
     """Fixed channel draws: the same mels every validation. "random_ids" is the
     co-training channel on uniformly random payloads, "doubled" on
     doubled_payloads; ``rate_caches`` adds the
@@ -184,10 +189,11 @@ def validation_set(cache: list, random_cache: list, doubled_cache: list, seed: i
     "room" set (sample_room_channel over these responses, none of them
     the training bank's), ``busy`` a "busy" set (sample_busy_channel) and
     ``loud`` a "loud" set (the same with channel.LOUD_NOISE), ``mic`` a
-    "mic" set (the room channel through channel.random_mic)."""
+    "mic" set (the room channel through channel.random_mic), ``low`` a "low"
+    set (sample_low_channel)."""
     out = {}
     for kind in (VAL_CHANNELS + (("room",) if rooms else ()) + (("busy",) if busy else ())
-                 + (("loud",) if loud else ()) + (("mic",) if mic else ())):
+                 + (("loud",) if loud else ()) + (("mic",) if mic else ()) + (("low",) if low else ())):
         rng = validation_rng(seed, kind)
         items = {"random_ids": random_cache, "doubled": doubled_cache}.get(kind, cache)
         out[kind] = [(seq, receive_window(wav, draw_channel(rng, kind, rooms), rng)) for seq, wav in items]
@@ -232,6 +238,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fraction of items from the loud channel (the busy-place channel with most noise "
                         "in one or two octaves of the token band, channel.LOUD_NOISE); adds a 'loud' "
                         "validation set")
+    p.add_argument("--p-low", type=float, default=0.0,
+                   help="fraction of items from the low-SNR channel (channel.sample_low_channel: "
+                        "mixtures, talkers and coloured noise at -13..-4 dB); adds a 'low' validation set")
     p.add_argument("--p-mic", type=float, default=0.0,
                    help="fraction of items, whatever their channel, that also pass through a "
                         "microphone (channel.random_mic: a tilt within the receiver equaliser's "
@@ -306,9 +315,9 @@ def check_args(a: argparse.Namespace) -> int | None:
     if not a.checkpoint.is_file():
         print(f"artoo-finetune-asr: checkpoint not found: {a.checkpoint}", file=sys.stderr)
         return 2
-    fracs = (a.p_harsh, a.p_room, a.p_busy, a.p_loud)
+    fracs = (a.p_harsh, a.p_room, a.p_busy, a.p_loud, a.p_low)
     if min(fracs) < 0 or sum(fracs) > 1 + 1e-9:
-        print(f"artoo-finetune-asr: --p-harsh + --p-room + --p-busy + --p-loud must lie in [0, 1], "
+        print(f"artoo-finetune-asr: --p-harsh + --p-room + --p-busy + --p-loud + --p-low must lie in [0, 1], "
               f"got {sum(fracs):g}",
               file=sys.stderr)
         return 2
@@ -405,7 +414,7 @@ def build_validation(a: argparse.Namespace, tts: TTS, corpus: dict, fpts: list[i
     doubled messages, the RATE_CHANNELS sets within the --fpt range when it
     names several rates (fast_room also needs --p-room), the room set with
     --p-room, the busy set with --p-busy, the loud set with --p-loud, the mic
-    set with --p-mic."""
+    set with --p-mic, the low set with --p-low."""
     rates = {}
     if len(fpts) > 1:
         rates = {name: token_audio_cache(tts, corpus["val"][: a.val_size], a.seed + 3 + k, False, (f,))
@@ -415,14 +424,14 @@ def build_validation(a: argparse.Namespace, tts: TTS, corpus: dict, fpts: list[i
                           token_audio_cache(tts, random_payloads(a.val_size, a.seed + 1000), a.seed + 2, False),
                           token_audio_cache(tts, doubled_payloads(a.val_size, a.seed + 1000), a.seed + 5, False),
                           rate_caches=rates, rooms=val_rooms, busy=a.p_busy > 0, loud=a.p_loud > 0,
-                          mic=a.p_mic > 0)
+                          mic=a.p_mic > 0, low=a.p_low > 0)
 
 
 def batch_stream(a: argparse.Namespace, cache: list, rooms: list[np.ndarray] | None, step: int) -> Iterator:
     """Endless training batches, inline (--workers 0) or from worker processes;
     seeded from seed + step, so a resumed run draws fresh ones."""
     data = Batches(cache, a.batch_size, a.seed + step, a.p_harsh, a.p_room, rooms, a.p_busy, a.p_loud,
-                   a.p_mic)
+                   a.p_mic, a.p_low)
     return iter(torch.utils.data.DataLoader(data, batch_size=None, num_workers=a.workers,
                                             persistent_workers=a.workers > 0) if a.workers else data)
 

@@ -254,6 +254,32 @@ def test_loud_channel_puts_its_noise_in_one_band(tmp_path):
     assert main(args + ["--p-busy", "0.4"]) == 2      # 0.5 harsh + 0.5 loud + 0.4 busy > 1
 
 
+def test_low_channel_puts_the_noise_above_the_message(tmp_path):
+    """The low-SNR channel always adds LOW_NOISE at -13..-4 dB; with --p-low
+    the kinds take their fractions with low last (no --p-low: the old draws),
+    artoo-finetune-asr adds a 'low' validation set, and the fractions still
+    must fit in 1."""
+    from collections import Counter
+
+    from exporter import channel as ch
+    from exporter.finetune_asr import Batches, main
+
+    rng = np.random.default_rng(5)
+    draws = [ch.sample_low_channel(rng) for _ in range(400)]
+    assert all(-13 <= p.snr_db <= -4 for p in draws)
+    kinds = Counter(p.noise_kind for p in draws)
+    assert set(kinds) == set(ch.LOW_NOISE) and kinds["mixed"] == max(kinds.values())
+    b = Batches([], 1, 0, p_harsh=0.2, p_room=0.3, p_busy=0.1, p_loud=0.2, p_low=0.15)
+    assert [b.channel_kind(u) for u in (0.79, 0.8, 0.94, 0.96)] == ["loud", "low", "low", "train"]
+    old = Batches([], 1, 0, p_harsh=0.2, p_room=0.3, p_busy=0.1, p_loud=0.2)
+    assert [old.channel_kind(u) for u in (0.79, 0.8, 0.94)] == ["loud", "train", "train"]
+    args = one_step_finetune(tmp_path, "--p-low", "0.5")
+    assert main(args) == 0
+    val = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()][-1]["val"]
+    assert "low" in val and "loud" not in val
+    assert main(args + ["--p-loud", "0.6"]) == 2
+
+
 def test_microphone_response_tilts_and_colours(tmp_path):
     """channel.tilt makes the slope it is asked for (0 dB at the pivot, capped),
     random_mic stays within the equaliser's deadband, a channel without a
