@@ -364,6 +364,23 @@ BUSY_NOISE = {"crowd": 0.35, "babble": 0.25, "bursts": 0.15, "clicks": 0.1, "whi
 LOUD_NOISE = {"band": 0.45, "crowd": 0.25, "babble": 0.1, "bursts": 0.1, "mixed": 0.1}
 
 
+def _mild_channel(rng: np.random.Generator, p_room: float, p_drift: float,
+                  p_speaker: float | None = None) -> ChannelParams:
+    """The shared start of the busy and low channels, in their draw order:
+    gain, a small speaker (with ``p_speaker``; no draw if None), speaker EQ
+    (50 %), a mild room (``p_room``), drift (``p_drift``)."""
+    p = ChannelParams(gain_db=float(rng.uniform(-12, 6)))
+    if p_speaker is not None:
+        p.speaker = bool(rng.random() < p_speaker)
+    if rng.random() < 0.5:
+        p.eq = random_eq(rng)
+    if rng.random() < p_room:
+        p.rt60, p.drr_db, p.room = float(rng.uniform(0.2, 0.8)), float(rng.uniform(0, 10)), True
+    if rng.random() < p_drift:
+        p.drift = float(rng.uniform(-0.02, 0.02))
+    return p
+
+
 def sample_busy_channel(rng: np.random.Generator, mix: dict[str, float] | None = None) -> ChannelParams:
     """Busy places (cafes, halls, kitchens): loud non-stationary noise,
     mostly crowds and talkers, at -8..6 dB, with a mild room (30 %), a small
@@ -371,13 +388,7 @@ def sample_busy_channel(rng: np.random.Generator, mix: dict[str, float] | None =
     -3..20 dB and come with long rooms; a crowd at 0 dB is louder than the
     message in its peaks. ``mix``: the noise kinds' shares (BUSY_NOISE;
     LOUD_NOISE for the loud channel). No measured data is used here."""
-    p = ChannelParams(gain_db=float(rng.uniform(-12, 6)), speaker=bool(rng.random() < 0.5))
-    if rng.random() < 0.5:
-        p.eq = random_eq(rng)
-    if rng.random() < 0.3:
-        p.rt60, p.drr_db, p.room = float(rng.uniform(0.2, 0.8)), float(rng.uniform(0, 10)), True
-    if rng.random() < 0.3:
-        p.drift = float(rng.uniform(-0.02, 0.02))
+    p = _mild_channel(rng, p_room=0.3, p_drift=0.3, p_speaker=0.5)
     mix = BUSY_NOISE if mix is None else mix
     p.noise_kind = str(rng.choice(list(mix), p=list(mix.values())))
     p.snr_db = float(rng.uniform(-12, -3)) if p.noise_kind == "mixed" else float(rng.uniform(-8, 6))
@@ -394,13 +405,7 @@ def sample_low_channel(rng: np.random.Generator) -> ChannelParams:
     (20 %), drift (40 %), speaker EQ (50 %). The other channels put under 5 %
     of their items below -5 dB, where the default profile loses half its
     messages. No measured data is used here."""
-    p = ChannelParams(gain_db=float(rng.uniform(-12, 6)))
-    if rng.random() < 0.5:
-        p.eq = random_eq(rng)
-    if rng.random() < 0.2:
-        p.rt60, p.drr_db, p.room = float(rng.uniform(0.2, 0.8)), float(rng.uniform(0, 10)), True
-    if rng.random() < 0.4:
-        p.drift = float(rng.uniform(-0.02, 0.02))
+    p = _mild_channel(rng, p_room=0.2, p_drift=0.4)
     p.noise_kind = str(rng.choice(list(LOW_NOISE), p=list(LOW_NOISE.values())))
     p.snr_db = float(rng.uniform(-13, -4))
     return p
