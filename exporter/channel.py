@@ -282,6 +282,10 @@ class ChannelParams:
     # (both reach the capsule): a spectral tilt and resonances (random_mic).
     mic_tilt_db_per_oct: float = 0.0
     mic_eq: list[tuple[float, float, float]] | None = None
+    # The path's colour, after the room and before the noise: a head or a
+    # body beside the microphone, or air over distance, tilts the message
+    # and not the ambient noise (sample_far_channel).
+    path_tilt_db_per_oct: float = 0.0
 
 
 def random_eq(rng: np.random.Generator, gain_db: tuple[float, float] = (-8.0, 8.0),
@@ -411,6 +415,35 @@ def sample_low_channel(rng: np.random.Generator) -> ChannelParams:
     return p
 
 
+# sample_far_channel's path tilt: +-this dB/octave. A head beside the
+# microphone lifts 2-5 kHz and shadows the lows by about 6-8 dB/octave over the
+# token band; the co-training and mic channels stay within +-3.
+FAR_TILT_DB_PER_OCT = 8.0
+
+
+def sample_far_channel(rng: np.random.Generator) -> ChannelParams:
+    """Beyond the critical distance: a long, frequency-dependent room
+    (room_rir, RT60 0.5-3 s log-uniform) whose tail is louder than the direct
+    path (DRR -10..0 dB), a path tilt (60 %, +-FAR_TILT_DB_PER_OCT, on the
+    message only), a small speaker (50 %), speaker EQ (50 %), drift (30 %),
+    and textures or coloured noise at 0..20 dB (85 %). The harsh channel puts
+    few items below -3 dB DRR with RT60 above 1 s. No measured data is used
+    here."""
+    p = ChannelParams(gain_db=float(rng.uniform(-12, 6)), speaker=bool(rng.random() < 0.5))
+    if rng.random() < 0.5:
+        p.eq = random_eq(rng)
+    p.rt60 = float(np.exp(rng.uniform(np.log(0.5), np.log(3.0))))
+    p.drr_db, p.room = float(rng.uniform(-10, 0)), True
+    if rng.random() < 0.6:
+        p.path_tilt_db_per_oct = float(rng.uniform(-FAR_TILT_DB_PER_OCT, FAR_TILT_DB_PER_OCT))
+    if rng.random() < 0.3:
+        p.drift = float(rng.uniform(-0.02, 0.02))
+    if rng.random() < 0.85:
+        p.snr_db = float(rng.uniform(0, 20))
+        p.noise_kind = str(rng.choice(TEXTURE_KINDS)) if rng.random() < 0.5 else str(rng.choice(["white", "pink", "brown", "mixed"]))
+    return p
+
+
 def shoebox_bank(n: int, seed: int, rt60: tuple[float, float] = (0.2, 1.5),
                  distance_m: tuple[float, float] = (0.5, 5.0), progress: bool = False) -> list[np.ndarray]:
     """n shoebox_rir responses, RT60 log-uniform and distance uniform in the
@@ -460,8 +493,8 @@ def sample_room_channel(rng: np.random.Generator, bank: list[np.ndarray]) -> Cha
 
 
 def apply_channel(x: np.ndarray, p: ChannelParams, rng: np.random.Generator) -> np.ndarray:
-    """Speaker (EQ, clipping) -> room (reverb) -> clock (drift) -> ambient noise
-    -> microphone (tilt, resonances) -> mic gain.
+    """Speaker (EQ, clipping) -> room (reverb) -> clock (drift) -> path tilt
+    -> ambient noise -> microphone (tilt, resonances) -> mic gain.
     The input is assumed peak-normalised (the transmitter plays at 0.9 peak)."""
     clean_ref = active_power(x)
     y = np.asarray(x, np.float32)
@@ -478,6 +511,7 @@ def apply_channel(x: np.ndarray, p: ChannelParams, rng: np.random.Generator) -> 
         rir = room_rir(p.rt60, p.drr_db, rng) if p.room else exp_rir(p.rt60, drr_db=p.drr_db, rng=rng)
         y = convolve(y, rir)
     y = drift(y, p.drift)
+    y = tilt(y, p.path_tilt_db_per_oct)
     if p.snr_db is not None:
         y = add_noise(y, p.snr_db, p.noise_kind, rng, ref_power=active_power(y) if clean_ref > 0 else None)
     y = tilt(y, p.mic_tilt_db_per_oct)

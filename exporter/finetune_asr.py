@@ -15,6 +15,7 @@ textures), and with ``--p-room`` from channel.sample_room_channel
 (image-source shoeboxes 0.5-5 m, a small speaker, noise down to -10 dB),
 ``--p-busy``/``--p-loud`` from the busy-place channels (sample_busy_channel),
 ``--p-low`` from noise louder than the message (sample_low_channel),
+``--p-far`` from far, reverberant rooms (sample_far_channel),
 and with ``--p-mic`` any item also through a microphone (channel.random_mic),
 cut and normalised as the receiver does (data.receive_window).
 
@@ -59,7 +60,7 @@ VAL_CHANNELS = ("train", "harsh", "rt60_1.2s", "random_ids", "doubled")
 RATE_CHANNELS = {"fast": (3, "train"), "slow": (9, "harsh"), "fast_room": (3, "room")}
 # Every validation set's name, in a fixed order: its index seeds the set's
 # channel draws, so no two sets share a random stream (new names go last).
-VAL_SET_NAMES = VAL_CHANNELS + ("room", "busy", "loud", "fast", "slow", "mic", "fast_room", "low")
+VAL_SET_NAMES = VAL_CHANNELS + ("room", "busy", "loud", "fast", "slow", "mic", "fast_room", "low", "far")
 
 
 def validation_rng(seed: int, name: str) -> np.random.Generator:
@@ -131,6 +132,8 @@ def draw_channel(rng: np.random.Generator, kind: str, rooms: list[np.ndarray] | 
         return ch.sample_busy_channel(rng, ch.LOUD_NOISE)
     if kind == "low":
         return ch.sample_low_channel(rng)
+    if kind == "far":
+        return ch.sample_far_channel(rng)
     if kind == "mic":       # validation: the room channel, every item through a microphone
         return ch.random_mic(rng, ch.sample_room_channel(rng, rooms or []))
     if kind.startswith("rt60_"):
@@ -143,17 +146,17 @@ class Batches(torch.utils.data.IterableDataset):
 
     def __init__(self, cache: list, batch: int, seed: int, p_harsh: float,
                  p_room: float = 0.0, rooms: list[np.ndarray] | None = None, p_busy: float = 0.0,
-                 p_loud: float = 0.0, p_mic: float = 0.0, p_low: float = 0.0):
+                 p_loud: float = 0.0, p_mic: float = 0.0, p_low: float = 0.0, p_far: float = 0.0):
         self.cache, self.batch, self.seed, self.p_harsh = cache, batch, seed, p_harsh
         self.p_room, self.rooms, self.p_busy, self.p_loud = p_room, rooms or [], p_busy, p_loud
-        self.p_mic, self.p_low = p_mic, p_low
+        self.p_mic, self.p_low, self.p_far = p_mic, p_low, p_far
 
     def channel_kind(self, u: float) -> str:
         """The channel of an item drawn with u ~ U[0, 1): room, harsh, busy,
-        loud and low in turn take their fractions, the co-training channel the
-        rest (low last, so that runs without it draw as before)."""
-        edges = np.cumsum([self.p_room, self.p_harsh, self.p_busy, self.p_loud, self.p_low])
-        return ("room", "harsh", "busy", "loud", "low", "train")[int(np.searchsorted(edges, u, side="right"))]
+        loud, low and far in turn take their fractions, the co-training channel
+        the rest (new kinds last, so that runs without them draw as before)."""
+        edges = np.cumsum([self.p_room, self.p_harsh, self.p_busy, self.p_loud, self.p_low, self.p_far])
+        return ("room", "harsh", "busy", "loud", "low", "far", "train")[int(np.searchsorted(edges, u, side="right"))]
 
     def __iter__(self):
         torch.set_num_threads(1)
@@ -181,7 +184,7 @@ def validation_set(cache: list, random_cache: list, doubled_cache: list, seed: i
                    rate_caches: dict | None = None,
                    rooms: list[np.ndarray] | None = None,
                    busy: bool = False, loud: bool = False, mic: bool = False,
-                   low: bool = False) -> dict[str, list[tuple[list[int], np.ndarray]]]:
+                   low: bool = False, far: bool = False) -> dict[str, list[tuple[list[int], np.ndarray]]]:
     """Fixed channel draws: the same mels every validation. "random_ids" is the
     co-training channel on uniformly random payloads, "doubled" on
     doubled_payloads; ``rate_caches`` adds the
@@ -190,10 +193,11 @@ def validation_set(cache: list, random_cache: list, doubled_cache: list, seed: i
     the training bank's), ``busy`` a "busy" set (sample_busy_channel) and
     ``loud`` a "loud" set (the same with channel.LOUD_NOISE), ``mic`` a
     "mic" set (the room channel through channel.random_mic), ``low`` a "low"
-    set (sample_low_channel)."""
+    set (sample_low_channel), ``far`` a "far" set (sample_far_channel)."""
     out = {}
     for kind in (VAL_CHANNELS + (("room",) if rooms else ()) + (("busy",) if busy else ())
-                 + (("loud",) if loud else ()) + (("mic",) if mic else ()) + (("low",) if low else ())):
+                 + (("loud",) if loud else ()) + (("mic",) if mic else ()) + (("low",) if low else ())
+                 + (("far",) if far else ())):
         rng = validation_rng(seed, kind)
         items = {"random_ids": random_cache, "doubled": doubled_cache}.get(kind, cache)
         out[kind] = [(seq, receive_window(wav, draw_channel(rng, kind, rooms), rng)) for seq, wav in items]
@@ -241,6 +245,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--p-low", type=float, default=0.0,
                    help="fraction of items from the low-SNR channel (channel.sample_low_channel: "
                         "mixtures, talkers and coloured noise at -13..-4 dB); adds a 'low' validation set")
+    p.add_argument("--p-far", type=float, default=0.0,
+                   help="fraction of items from the far-room channel (channel.sample_far_channel: "
+                        "RT60 0.5-3 s with the tail above the direct path, a head-like path tilt, "
+                        "noise at 0..20 dB); adds a 'far' validation set")
     p.add_argument("--p-mic", type=float, default=0.0,
                    help="fraction of items, whatever their channel, that also pass through a "
                         "microphone (channel.random_mic: a tilt within the receiver equaliser's "
@@ -315,9 +323,9 @@ def check_args(a: argparse.Namespace) -> int | None:
     if not a.checkpoint.is_file():
         print(f"artoo-finetune-asr: checkpoint not found: {a.checkpoint}", file=sys.stderr)
         return 2
-    fracs = (a.p_harsh, a.p_room, a.p_busy, a.p_loud, a.p_low)
+    fracs = (a.p_harsh, a.p_room, a.p_busy, a.p_loud, a.p_low, a.p_far)
     if min(fracs) < 0 or sum(fracs) > 1 + 1e-9:
-        print(f"artoo-finetune-asr: --p-harsh + --p-room + --p-busy + --p-loud + --p-low must lie in [0, 1], "
+        print(f"artoo-finetune-asr: --p-harsh + --p-room + --p-busy + --p-loud + --p-low + --p-far must lie in [0, 1], "
               f"got {sum(fracs):g}",
               file=sys.stderr)
         return 2
@@ -414,7 +422,7 @@ def build_validation(a: argparse.Namespace, tts: TTS, corpus: dict, fpts: list[i
     doubled messages, the RATE_CHANNELS sets within the --fpt range when it
     names several rates (fast_room also needs --p-room), the room set with
     --p-room, the busy set with --p-busy, the loud set with --p-loud, the mic
-    set with --p-mic, the low set with --p-low."""
+    set with --p-mic, the low set with --p-low, the far set with --p-far."""
     rates = {}
     if len(fpts) > 1:
         rates = {name: token_audio_cache(tts, corpus["val"][: a.val_size], a.seed + 3 + k, False, (f,))
@@ -424,14 +432,14 @@ def build_validation(a: argparse.Namespace, tts: TTS, corpus: dict, fpts: list[i
                           token_audio_cache(tts, random_payloads(a.val_size, a.seed + 1000), a.seed + 2, False),
                           token_audio_cache(tts, doubled_payloads(a.val_size, a.seed + 1000), a.seed + 5, False),
                           rate_caches=rates, rooms=val_rooms, busy=a.p_busy > 0, loud=a.p_loud > 0,
-                          mic=a.p_mic > 0, low=a.p_low > 0)
+                          mic=a.p_mic > 0, low=a.p_low > 0, far=a.p_far > 0)
 
 
 def batch_stream(a: argparse.Namespace, cache: list, rooms: list[np.ndarray] | None, step: int) -> Iterator:
     """Endless training batches, inline (--workers 0) or from worker processes;
     seeded from seed + step, so a resumed run draws fresh ones."""
     data = Batches(cache, a.batch_size, a.seed + step, a.p_harsh, a.p_room, rooms, a.p_busy, a.p_loud,
-                   a.p_mic, a.p_low)
+                   a.p_mic, a.p_low, a.p_far)
     return iter(torch.utils.data.DataLoader(data, batch_size=None, num_workers=a.workers,
                                             persistent_workers=a.workers > 0) if a.workers else data)
 

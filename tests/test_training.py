@@ -280,6 +280,53 @@ def test_low_channel_puts_the_noise_above_the_message(tmp_path):
     assert main(args + ["--p-loud", "0.6"]) == 2
 
 
+def test_far_channel_rings_longer_than_the_direct_path(tmp_path):
+    """The far channel always draws a long room with the tail above the direct
+    path, tilts the message and not the ambient noise, takes its fraction
+    after low (no --p-far: the old draws), and artoo-finetune-asr adds a 'far'
+    validation set."""
+    from exporter import channel as ch
+    from exporter.finetune_asr import Batches, main
+
+    rng = np.random.default_rng(6)
+    draws = [ch.sample_far_channel(rng) for _ in range(400)]
+    assert all(p.room and 0.5 <= p.rt60 <= 3.0 and -10 <= p.drr_db <= 0 for p in draws)
+    tilts = np.array([p.path_tilt_db_per_oct for p in draws])
+    assert 0.5 < np.mean(tilts != 0) < 0.7 and np.max(np.abs(tilts)) <= ch.FAR_TILT_DB_PER_OCT
+    assert np.max(np.abs(tilts)) > 0.8 * ch.FAR_TILT_DB_PER_OCT
+
+    # the path tilt acts before the noise: a 500 Hz + 4 kHz message, then silence
+    n = 4 * ch.SR
+    t = np.arange(n // 2) / ch.SR
+    msg = np.zeros(n, np.float32)
+    msg[: n // 2] = np.sin(2 * np.pi * 500 * t) + np.sin(2 * np.pi * 4000 * t)
+    tilted = ch.ChannelParams(path_tilt_db_per_oct=6.0, snr_db=10.0, noise_kind="white")
+    flat = ch.ChannelParams(snr_db=10.0, noise_kind="white")
+    y_t = ch.apply_channel(msg, tilted, np.random.default_rng(1))
+    y_f = ch.apply_channel(msg, flat, np.random.default_rng(1))
+    # the same white noise in the silent half, only rescaled to the message's power
+    # (away from the edges: the tilt is applied over the whole buffer, circularly)
+    tail_t, tail_f = y_t[n // 2 + ch.SR // 4: n - ch.SR // 4], y_f[n // 2 + ch.SR // 4: n - ch.SR // 4]
+    gain = np.sqrt(np.mean(tail_t ** 2) / np.mean(tail_f ** 2))
+    np.testing.assert_allclose(tail_t, gain * tail_f, atol=2e-3 * float(np.std(tail_t)))
+
+    def hi_over_lo_db(y):
+        spec = np.abs(np.fft.rfft(y[ch.SR // 2: ch.SR * 3 // 2])) ** 2   # 1 s: 1 Hz bins
+        return 10 * np.log10(spec[3990:4011].sum() / spec[490:511].sum())
+    # 500 Hz is one octave under the 1 kHz pivot (-6 dB), 4 kHz two above (+12)
+    assert 17.0 < hi_over_lo_db(y_t) - hi_over_lo_db(y_f) < 19.0
+
+    b = Batches([], 1, 0, p_harsh=0.2, p_room=0.3, p_busy=0.1, p_loud=0.2, p_low=0.1, p_far=0.05)
+    assert [b.channel_kind(u) for u in (0.89, 0.91, 0.94, 0.96)] == ["low", "far", "far", "train"]
+    old = Batches([], 1, 0, p_harsh=0.2, p_room=0.3, p_busy=0.1, p_loud=0.2, p_low=0.1)
+    assert [old.channel_kind(u) for u in (0.89, 0.91, 0.96)] == ["low", "train", "train"]
+    args = one_step_finetune(tmp_path, "--p-far", "0.5")
+    assert main(args) == 0
+    val = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()][-1]["val"]
+    assert "far" in val and "low" not in val
+    assert main(args + ["--p-low", "0.6"]) == 2
+
+
 def test_microphone_response_tilts_and_colours(tmp_path):
     """channel.tilt makes the slope it is asked for (0 dB at the pivot, capped),
     random_mic stays within the equaliser's deadband, a channel without a
