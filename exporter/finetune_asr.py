@@ -180,24 +180,30 @@ class Batches(torch.utils.data.IterableDataset):
             yield mel, mel_len, tok, tok_len
 
 
+# The validation sets a run adds with a channel fraction > 0, in their order in
+# the metrics: set name -> the run argument (also the channel kind drawn).
+OPTIONAL_VAL_SETS = {"busy": "p_busy", "loud": "p_loud", "mic": "p_mic", "low": "p_low", "far": "p_far"}
+
+
 def validation_set(cache: list, random_cache: list, doubled_cache: list, seed: int = 11,
                    rate_caches: dict | None = None,
                    rooms: list[np.ndarray] | None = None,
-                   busy: bool = False, loud: bool = False, mic: bool = False,
-                   low: bool = False, far: bool = False) -> dict[str, list[tuple[list[int], np.ndarray]]]:
+                   extra: Sequence[str] = ()) -> dict[str, list[tuple[list[int], np.ndarray]]]:
     """Fixed channel draws: the same mels every validation. "random_ids" is the
     co-training channel on uniformly random payloads, "doubled" on
     doubled_payloads; ``rate_caches`` adds the
     RATE_CHANNELS sets (name -> cache spoken at that rate), ``rooms`` a
     "room" set (sample_room_channel over these responses, none of them
-    the training bank's), ``busy`` a "busy" set (sample_busy_channel) and
-    ``loud`` a "loud" set (the same with channel.LOUD_NOISE), ``mic`` a
-    "mic" set (the room channel through channel.random_mic), ``low`` a "low"
-    set (sample_low_channel), ``far`` a "far" set (sample_far_channel)."""
+    the training bank's), ``extra`` the OPTIONAL_VAL_SETS it names (draw_channel's
+    kinds: "busy" sample_busy_channel, "loud" the same with channel.LOUD_NOISE,
+    "mic" the room channel through channel.random_mic, "low"
+    sample_low_channel, "far" sample_far_channel), in OPTIONAL_VAL_SETS' order."""
+    unknown = set(extra) - set(OPTIONAL_VAL_SETS)
+    if unknown:
+        raise ValueError(f"unknown validation sets: {sorted(unknown)}")
     out = {}
-    for kind in (VAL_CHANNELS + (("room",) if rooms else ()) + (("busy",) if busy else ())
-                 + (("loud",) if loud else ()) + (("mic",) if mic else ()) + (("low",) if low else ())
-                 + (("far",) if far else ())):
+    for kind in (VAL_CHANNELS + (("room",) if rooms else ())
+                 + tuple(k for k in OPTIONAL_VAL_SETS if k in extra)):
         rng = validation_rng(seed, kind)
         items = {"random_ids": random_cache, "doubled": doubled_cache}.get(kind, cache)
         out[kind] = [(seq, receive_window(wav, draw_channel(rng, kind, rooms), rng)) for seq, wav in items]
@@ -431,8 +437,8 @@ def build_validation(a: argparse.Namespace, tts: TTS, corpus: dict, fpts: list[i
     return validation_set(token_audio_cache(tts, corpus["val"][: a.val_size], a.seed + 1, False),
                           token_audio_cache(tts, random_payloads(a.val_size, a.seed + 1000), a.seed + 2, False),
                           token_audio_cache(tts, doubled_payloads(a.val_size, a.seed + 1000), a.seed + 5, False),
-                          rate_caches=rates, rooms=val_rooms, busy=a.p_busy > 0, loud=a.p_loud > 0,
-                          mic=a.p_mic > 0, low=a.p_low > 0, far=a.p_far > 0)
+                          rate_caches=rates, rooms=val_rooms,
+                          extra=[k for k, arg in OPTIONAL_VAL_SETS.items() if getattr(a, arg) > 0])
 
 
 def batch_stream(a: argparse.Namespace, cache: list, rooms: list[np.ndarray] | None, step: int) -> Iterator:
