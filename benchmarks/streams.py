@@ -248,6 +248,7 @@ class Condition:
     clip: float | None = None     # hard clip level (the token audio peaks at 0.9)
     rt60: float | None = None     # synthetic diffuse tail (exporter.channel.exp_rir), tail energy = direct
     noise_file: str | None = None # one real recording instead of the loop over all 12
+    room_file: str | None = None  # with room: one measured room instead of the cycle over all 6
     sim_room_m: float | None = None  # simulated shoebox (channel.shoebox_rir), speaker-mic distance
     sim_rt60: tuple[float, float] = (0.3, 0.8)   # its RT60 range, drawn per message
     tilt_db_oct: float | None = None  # microphone/mount tilt: +-this dB/octave (sign drawn per message)
@@ -255,7 +256,7 @@ class Condition:
     def describe(self) -> str:
         bits = []
         if self.room:
-            bits.append("measured rooms")
+            bits.append(Path(self.room_file).stem.replace("rir_", "") if self.room_file else "measured rooms")
         if self.sim_room_m:
             bits.append(f"sim. room {self.sim_room_m:g} m")
         if self.tilt_db_oct:
@@ -381,7 +382,7 @@ def build_stream(synth: Synth, texts: Sequence[str], cond: Condition, seed: int 
 
     # Seeded per (seed, condition name): the same stream every run and process.
     rng = np.random.default_rng([seed, *cond.name.encode()])
-    rooms = list(rir_files()) if cond.room else []
+    rooms = ([cond.room_file] if cond.room_file else list(rir_files())) if cond.room else []
     pieces: list[tuple[int, np.ndarray]] = []
     sent: list[Sent] = []
     pos = int(LEAD_IN_S * SR)

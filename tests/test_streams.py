@@ -7,6 +7,8 @@ figure against the 95 % target), and 10 s of real noise alone no valid message.
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -64,6 +66,18 @@ def test_stream_places_chirps_where_it_says(ps_synth, name):
     assert all(0.3 * k <= g <= (2.0 + 0.4) * k for g in gaps), gaps   # + tail and lead
     if name.startswith("room"):
         assert all(s.rir for s in st.sent) and any(src.startswith("noise/") for src in st.sources)
+
+
+def test_one_room_condition_sends_every_message_through_that_room(ps_synth):
+    """Condition(room_file=...) (benchmarks/room_diagnosis.py) convolves every
+    transmission with that one room; room=True alone cycles over all six."""
+    rel = S.rir_files()[2]
+    texts = S.test_messages(4, seed=1)
+    one = S.build_stream(ps_synth, texts, S.Condition("one", room=True, room_file=rel), seed=1)
+    assert [s.rir for s in one.sent] == [rel] * 4 and one.sources == [rel]
+    cyc = S.build_stream(ps_synth, texts, S.Condition("cyc", room=True), seed=1)
+    assert [s.rir for s in cyc.sent] == list(S.rir_files()[:4])
+    assert S.Condition("one", room=True, room_file=rel).describe() == Path(rel).stem.replace("rir_", "")
 
 
 def test_score_counts():
