@@ -322,6 +322,15 @@ def random_mic(rng: np.random.Generator, p: ChannelParams) -> ChannelParams:
     return p
 
 
+COLOURED_KINDS = ("white", "pink", "brown", "mixed")
+
+
+def texture_or_coloured(rng: np.random.Generator, p_texture: float) -> str:
+    """A noise kind: one of TEXTURE_KINDS with p_texture, else a coloured one
+    (the harsh, room and far channels; one draw for the choice, one for the kind)."""
+    return str(rng.choice(TEXTURE_KINDS)) if rng.random() < p_texture else str(rng.choice(list(COLOURED_KINDS)))
+
+
 def sample_channel(rng: np.random.Generator, snr_range: tuple[float, float] = (-5.0, 30.0), p_clean: float = 0.05) -> ChannelParams:
     """The training distribution of the waveform channel."""
     if rng.random() < p_clean:
@@ -337,7 +346,7 @@ def sample_channel(rng: np.random.Generator, snr_range: tuple[float, float] = (-
         p.drift = float(rng.uniform(-0.02, 0.02))
     if rng.random() < 0.85:
         p.snr_db = float(rng.uniform(*snr_range))
-        p.noise_kind = str(rng.choice(["white", "pink", "brown", "mixed"]))
+        p.noise_kind = str(rng.choice(list(COLOURED_KINDS)))
     return p
 
 
@@ -357,7 +366,7 @@ def sample_harsh_channel(rng: np.random.Generator) -> ChannelParams:
         p.drift = float(rng.uniform(-0.02, 0.02))
     if rng.random() < 0.9:
         p.snr_db = float(rng.uniform(-3, 20))
-        p.noise_kind = str(rng.choice(TEXTURE_KINDS)) if rng.random() < 0.6 else str(rng.choice(["white", "pink", "brown", "mixed"]))
+        p.noise_kind = texture_or_coloured(rng, 0.6)
     return p
 
 
@@ -440,7 +449,7 @@ def sample_far_channel(rng: np.random.Generator) -> ChannelParams:
         p.drift = float(rng.uniform(-0.02, 0.02))
     if rng.random() < 0.85:
         p.snr_db = float(rng.uniform(0, 20))
-        p.noise_kind = str(rng.choice(TEXTURE_KINDS)) if rng.random() < 0.5 else str(rng.choice(["white", "pink", "brown", "mixed"]))
+        p.noise_kind = texture_or_coloured(rng, 0.5)
     return p
 
 
@@ -488,7 +497,7 @@ def sample_room_channel(rng: np.random.Generator, bank: list[np.ndarray]) -> Cha
     if rng.random() < 0.4:
         p.drift = float(rng.uniform(-0.02, 0.02))
     p.snr_db = float(rng.uniform(-10, -3)) if rng.random() < 0.25 else float(rng.uniform(-3, 15))
-    p.noise_kind = str(rng.choice(TEXTURE_KINDS)) if rng.random() < 0.5 else str(rng.choice(["white", "pink", "brown", "mixed"]))
+    p.noise_kind = texture_or_coloured(rng, 0.5)
     return p
 
 
