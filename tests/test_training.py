@@ -14,6 +14,11 @@ from exporter.models import ASR, TTS, count_params, length_regulate  # noqa: E40
 SHIPPED_CKPT = str(Path(__file__).resolve().parents[1] / "models" / "artoo.pt")
 
 
+def metrics(run_dir) -> list[dict]:
+    """A fine-tune run's metrics.jsonl, one dict per line."""
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
 def one_step_finetune(tmp_path, *extra: str) -> list[str]:
     """artoo-finetune-asr arguments for one step on the shipped checkpoint
     (2 items, a 4-message cache, 2-message validation sets), plus ``extra``."""
@@ -71,7 +76,7 @@ def test_training_smoke(tmp_path):
     rc = main(["--steps", "3", "--batch-size", "4", "--out", str(tmp_path), "--val-every", "3", "--val-size", "2",
                "--quiet", "--workers", "0", "--phase0", "0.34", "--phase1", "0.67", "--warmup", "2", "--calibrate-steps", "2"])
     assert rc == 0
-    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    rows = metrics(tmp_path)
     assert [r["step"] for r in rows] == [1, 2, 3]
     assert [r["phase"] for r in rows] == [0, 1, 2]  # all three phases ran
     assert "ctc_tts_wav" in rows[-1] and "rt" in rows[-1] and "val" in rows[-1]
@@ -111,7 +116,7 @@ def test_finetune_asr_smoke(tmp_path):
     args = ["--checkpoint", ckpt, "--steps", "3", "--batch-size", "3", "--cache", "6", "--val-size", "3",
             "--val-every", "3", "--ckpt-every", "3", "--workers", "0", "--quiet", "--out", str(tmp_path)]
     assert main(args) == 0
-    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    rows = metrics(tmp_path)
     assert rows[0]["step"] == 0 and rows[-1]["step"] == 3 and "val" in rows[-1]
     st = torch.load(tmp_path / "last.pt", weights_only=False)
     base = torch.load(ckpt, weights_only=False)
@@ -139,7 +144,7 @@ def test_finetune_asr_across_rates_and_strides(tmp_path):
     assert main(args) == 0
     st = torch.load(tmp_path / "last.pt", weights_only=False)
     assert st["asr_cfg"]["time_stride"] == 2
-    val = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()][-1]["val"]
+    val = metrics(tmp_path)[-1]["val"]
     assert {"fast", "slow", "doubled"} <= set(val) and "fast_room" not in set(val)   # no --p-room
     args[args.index("--steps") + 1] = "3"
     no_stride = [a for i, a in enumerate(args) if a != "--time-stride" and args[i - 1] != "--time-stride"]
@@ -153,7 +158,7 @@ def test_finetune_asr_across_rates_and_strides(tmp_path):
     rooms = one_step_finetune(tmp_path / "rooms", "--time-stride", "2", "--fpt", "3,6", "--p-room", "0.5",
                               "--rooms", "2")
     assert main(rooms) == 0
-    val = [json.loads(line) for line in (tmp_path / "rooms" / "metrics.jsonl").read_text().splitlines()][-1]["val"]
+    val = metrics(tmp_path / "rooms")[-1]["val"]
     assert {"fast", "fast_room", "room"} <= set(val) and "slow" not in val
 
 
@@ -176,7 +181,7 @@ def test_room_channel_uses_its_bank(tmp_path):
     assert np.sqrt(np.mean(quiet**2)) < 0.05 * np.sqrt(np.mean(x**2))   # 100 Hz: below the small speaker
     args = one_step_finetune(tmp_path, "--p-room", "0.5", "--rooms", "2")
     assert main(args) == 0
-    val = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()][-1]["val"]
+    val = metrics(tmp_path)[-1]["val"]
     assert "room" in val
 
 
@@ -206,7 +211,7 @@ def test_busy_channel_is_loud_and_crowded(tmp_path):
     assert all(ch.sample_harsh_channel(rng).noise_kind != "crowd" for _ in range(300))
     args = one_step_finetune(tmp_path, "--p-busy", "0.5")
     assert main(args) == 0
-    val = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()][-1]["val"]
+    val = metrics(tmp_path)[-1]["val"]
     assert "busy" in val
     assert main(args[:-1] + ["0.8"]) == 2      # 0.5 harsh + 0.8 busy > 1
 
@@ -249,7 +254,7 @@ def test_loud_channel_puts_its_noise_in_one_band(tmp_path):
     assert [old.channel_kind(u) for u in (0.59, 0.6, 0.99)] == ["busy", "train", "train"]
     args = one_step_finetune(tmp_path, "--p-loud", "0.5")
     assert main(args) == 0
-    val = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()][-1]["val"]
+    val = metrics(tmp_path)[-1]["val"]
     assert "loud" in val and "busy" not in val
     assert main(args + ["--p-busy", "0.4"]) == 2      # 0.5 harsh + 0.5 loud + 0.4 busy > 1
 
@@ -275,7 +280,7 @@ def test_low_channel_puts_the_noise_above_the_message(tmp_path):
     assert [old.channel_kind(u) for u in (0.79, 0.8, 0.94)] == ["loud", "train", "train"]
     args = one_step_finetune(tmp_path, "--p-low", "0.5")
     assert main(args) == 0
-    val = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()][-1]["val"]
+    val = metrics(tmp_path)[-1]["val"]
     assert "low" in val and "loud" not in val
     assert main(args + ["--p-loud", "0.6"]) == 2
 
@@ -322,7 +327,7 @@ def test_far_channel_rings_longer_than_the_direct_path(tmp_path):
     assert [old.channel_kind(u) for u in (0.89, 0.91, 0.96)] == ["low", "train", "train"]
     args = one_step_finetune(tmp_path, "--p-far", "0.5")
     assert main(args) == 0
-    val = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()][-1]["val"]
+    val = metrics(tmp_path)[-1]["val"]
     assert "far" in val and "low" not in val
     assert main(args + ["--p-low", "0.6"]) == 2
 
@@ -353,7 +358,7 @@ def test_microphone_response_tilts_and_colours(tmp_path):
     assert not np.allclose(ch.apply_channel(x, ch.random_mic(rng, ch.ChannelParams()), rng), x)
     args = one_step_finetune(tmp_path, "--p-mic", "0.5")
     assert main(args) == 0
-    val = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()][-1]["val"]
+    val = metrics(tmp_path)[-1]["val"]
     assert "mic" in val
     assert main(args[:-1] + ["1.5"]) == 2
 
@@ -418,7 +423,7 @@ def test_warm_started_room_cotraining_smoke(tmp_path):
                "--val-size", "2", "--quiet", "--workers", "0", "--phase0", "0", "--phase1", "0", "--warmup", "1",
                "--calibrate-steps", "0", "--p-room", "1.0", "--rooms", "2", "--random-frac", "0.1"])
     assert rc == 0
-    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    rows = metrics(tmp_path)
     assert [r["phase"] for r in rows] == [2, 2]
     assert "tts_wav_room" in rows[-1]["val"]
     # Warm: the shipped receiver reads the shipped transmitter from the first step.
