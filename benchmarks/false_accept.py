@@ -42,7 +42,7 @@ if not __package__ and str(REPO) not in sys.path:  # run as a script (python ben
     sys.path.insert(0, str(REPO))
 
 from benchmarks import streams as S  # noqa: E402
-from edge_runtime import Receiver, framing, vocab  # noqa: E402
+from edge_runtime import framing, profiles, vocab  # noqa: E402
 from edge_runtime.config import AUDIO  # noqa: E402
 
 SR = AUDIO.sample_rate
@@ -263,8 +263,8 @@ def main(argv: list[str] | None = None) -> int:
         g = run_garbage(bundle, a.n, a.seed, log=log, expected=a.expected)
     print(file=sys.stderr)
     noise = run_noise(bundle, a.noise_min, a.seed) if a.noise_min > 0 else None
-    # one slot grid per chip length the bundle's profiles speak (Receiver.slot_fpts)
-    bound = framing.false_accept_bound(slot_chips=len(Receiver(bundle=bundle).slot_fpts))
+    # one slot grid per chip length the bundle's profiles speak (as the Receiver reads them)
+    bound = framing.false_accept_bound(slot_chips=len(profiles.chip_frames(bundle.profiles or ("normal",))))
     if g:
         _report(g, bound)
     if noise:

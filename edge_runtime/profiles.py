@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import difflib
 from dataclasses import dataclass, replace
+from typing import Iterable
 
 from .config import AUDIO, FRAME, FrameConfig
 
@@ -88,6 +89,12 @@ DEFAULT_PROFILE = "normal"
 # Silence between the copies of a segment (each copy has its own lead, chirp
 # and tail): the receiver finalises one copy before the next one's chirp.
 COPY_GAP_S = 0.1
+
+
+def chip_frames(names: Iterable[str]) -> tuple[int, ...]:
+    """The distinct chip lengths (mel frames a token) of the named profiles,
+    shortest first; names that are not profiles are skipped."""
+    return tuple(sorted({PROFILES[n].frames_per_token for n in names if n in PROFILES}))
 
 
 class ProfileError(ValueError):

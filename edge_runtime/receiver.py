@@ -50,12 +50,11 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from . import align, equalize, framing, vocab
+from . import align, equalize, framing, profiles, vocab
 from .auth import Key, ReplayGuard
 from .config import AUDIO, FRAME, FrameConfig
 from .expect import Expected, match as match_expected
 from .mel import logmel, normalize_rms
-from .profiles import PROFILES
 from .preamble import DEFAULT_BLOCK, DEFAULT_THRESHOLD, MIN_SPACING_S, PreambleScanner, chirp
 
 log = logging.getLogger(__name__)
@@ -360,7 +359,7 @@ class Receiver:
         # token) of the profiles this bundle's ASR reads; a stand-in without
         # the list reads normal's.
         names = getattr(bundle, "profiles", None) or ("normal",)
-        self.slot_fpts = tuple(sorted({PROFILES[n].frames_per_token for n in names if n in PROFILES}))
+        self.slot_fpts = profiles.chip_frames(names)
         # ASR input cap (after undoing drift): the model window plus the tail
         self.max_model_samples = self.frame.max_tts_frames * HOP + int(round(self.frame.tail_s * SR))
         self.latency = report_latency_samples(self.frame)

@@ -42,6 +42,14 @@ def test_unknown_profile_names_the_nearest():
         profiles.get("ludicrous")
 
 
+def test_chip_frames_counts_each_chip_length_once():
+    # normal and robust speak the same chip: one slot grid, not two
+    assert profiles.chip_frames(["normal", "robust"]) == (6,)
+    assert profiles.chip_frames(["robust", "fast", "normal"]) == (3, 6)
+    assert profiles.chip_frames(["normal", "not-a-profile"]) == (6,)
+    assert profiles.chip_frames([]) == ()
+
+
 @pytest.mark.parametrize("level", framing.LEVELS)
 def test_segments_respect_the_profile_cap(level):
     rnd = random.Random(level)
