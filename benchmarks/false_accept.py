@@ -264,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
     print(file=sys.stderr)
     noise = run_noise(bundle, a.noise_min, a.seed) if a.noise_min > 0 else None
     # one slot grid per chip length the bundle's profiles speak (as the Receiver reads them)
-    bound = framing.false_accept_bound(slot_chips=len(profiles.chip_frames(bundle.profiles or ("normal",))))
+    bound = framing.false_accept_bound(slot_chips=len(profiles.chip_frames(bundle.profiles)))
     if g:
         _report(g, bound)
     if noise:

@@ -91,9 +91,11 @@ DEFAULT_PROFILE = "normal"
 COPY_GAP_S = 0.1
 
 
-def chip_frames(names: Iterable[str]) -> tuple[int, ...]:
+def chip_frames(names: Iterable[str] | None) -> tuple[int, ...]:
     """The distinct chip lengths (mel frames a token) of the named profiles,
-    shortest first; names that are not profiles are skipped."""
+    shortest first; names that are not profiles are skipped. No names (a
+    bundle or stand-in that lists none): the default profile's."""
+    names = tuple(names or ()) or (DEFAULT_PROFILE,)
     return tuple(sorted({PROFILES[n].frames_per_token for n in names if n in PROFILES}))
 
 

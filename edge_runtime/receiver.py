@@ -357,9 +357,8 @@ class Receiver:
         self.levels = tuple(sorted(dict.fromkeys(lv), key=lambda x: x != framing.DEFAULT_LEVEL))
         # Slot words (_slot_words): one grid per distinct chip (mel frames a
         # token) of the profiles this bundle's ASR reads; a stand-in without
-        # the list reads normal's.
-        names = getattr(bundle, "profiles", None) or ("normal",)
-        self.slot_fpts = profiles.chip_frames(names)
+        # the list reads the default profile's.
+        self.slot_fpts = profiles.chip_frames(getattr(bundle, "profiles", None))
         # ASR input cap (after undoing drift): the model window plus the tail
         self.max_model_samples = self.frame.max_tts_frames * HOP + int(round(self.frame.tail_s * SR))
         self.latency = report_latency_samples(self.frame)

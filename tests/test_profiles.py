@@ -47,7 +47,8 @@ def test_chip_frames_counts_each_chip_length_once():
     assert profiles.chip_frames(["normal", "robust"]) == (6,)
     assert profiles.chip_frames(["robust", "fast", "normal"]) == (3, 6)
     assert profiles.chip_frames(["normal", "not-a-profile"]) == (6,)
-    assert profiles.chip_frames([]) == ()
+    # a bundle that lists no profiles reads the default one's chip
+    assert profiles.chip_frames([]) == profiles.chip_frames(None) == (profiles.PROFILES[profiles.DEFAULT_PROFILE].frames_per_token,)
 
 
 @pytest.mark.parametrize("level", framing.LEVELS)
