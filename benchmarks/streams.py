@@ -253,6 +253,13 @@ class Condition:
     sim_rt60: tuple[float, float] = (0.3, 0.8)   # its RT60 range, drawn per message
     tilt_db_oct: float | None = None  # microphone/mount tilt: +-this dB/octave (sign drawn per message)
 
+    def __post_init__(self) -> None:
+        # a one-file choice without its switch would be ignored without a word
+        if self.room_file and not self.room:
+            raise ValueError(f"condition {self.name}: room_file needs room=True")
+        if self.noise_file and self.noise != "real":
+            raise ValueError(f"condition {self.name}: noise_file needs noise='real'")
+
     def describe(self) -> str:
         bits = []
         if self.room:

@@ -80,6 +80,13 @@ def test_one_room_condition_sends_every_message_through_that_room(ps_synth):
     assert S.Condition("one", room=True, room_file=rel).describe() == Path(rel).stem.replace("rir_", "")
 
 
+
+def test_a_one_file_choice_without_its_switch_is_refused():
+    with pytest.raises(ValueError, match="room_file needs room=True"):
+        S.Condition("x", room_file=S.rir_files()[0])
+    with pytest.raises(ValueError, match="noise_file needs noise='real'"):
+        S.Condition("x", snr_db=0.0, noise_file=S.noise_files()[0])
+
 def test_score_counts():
     sent = [S.Sent("a", 1.0, 2.0), S.Sent("b", 5.0, 6.0), S.Sent("c", 9.0, 10.0)]
     R = lambda t, v, s, at=0.0: S.Received(t, v, s, s + 1, at, 0.9)  # noqa: E731
