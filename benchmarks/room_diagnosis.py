@@ -76,7 +76,7 @@ def oracle_ter(bundle, rel: str, n: int, early_ms: float) -> tuple[float, float]
     for s in segs:
         a = M.assemble(M.token_audio(bundle, s, "tts_wav"))
         for resp, hyps in ((whole, hyp_w), (early, hyp_e)):
-            y = S._fftconv(a, resp)[: len(a) + S.SR // 2]
+            y = S.fftconv(a, resp)[: len(a) + S.SR // 2]
             hyps.append(M.decode_window(bundle, y, 0.0, len(s))[0])
     return 100 * corpus_cer(segs, hyp_w), 100 * corpus_cer(segs, hyp_e)
 

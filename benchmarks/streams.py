@@ -403,14 +403,14 @@ def build_stream(synth: Synth, texts: Sequence[str], cond: Condition, seed: int 
         if rooms:
             rir = rooms[k % len(rooms)]
             dry = ch.active_power(wav)
-            wav = _fftconv(wav, load_rir(rir))
+            wav = fftconv(wav, load_rir(rir))
             # Every reverberant transmission at the dry one's active power, so the
             # SNR holds per message whatever the room's gain.
             wav = wav * np.float32(np.sqrt(dry / max(ch.active_power(wav), 1e-20)))
         if cond.sim_room_m:
             dry = ch.active_power(wav)
             h = ch.shoebox_rir(float(rng.uniform(*cond.sim_rt60)), cond.sim_room_m, rng)
-            wav = _fftconv(ch.small_speaker(wav), h)
+            wav = fftconv(ch.small_speaker(wav), h)
             wav = wav * np.float32(np.sqrt(dry / max(ch.active_power(wav), 1e-20)))
         if cond.tilt_db_oct:
             dry = ch.active_power(wav)
@@ -418,7 +418,7 @@ def build_stream(synth: Synth, texts: Sequence[str], cond: Condition, seed: int 
             wav = wav * np.float32(np.sqrt(dry / max(ch.active_power(wav), 1e-20)))
         if cond.rt60:
             dry = ch.active_power(wav)
-            wav = _fftconv(wav, ch.exp_rir(cond.rt60, delay_s=0.02, rng=rng))
+            wav = fftconv(wav, ch.exp_rir(cond.rt60, delay_s=0.02, rng=rng))
             wav = wav * np.float32(np.sqrt(dry / max(ch.active_power(wav), 1e-20)))
         pieces.append((pos, wav))
         sent.append(Sent(text, (pos + off) / SR, (pos + end) / SR, rir))
@@ -454,7 +454,10 @@ def spectral_tilt(x: np.ndarray, db_per_oct: float, pivot_hz: float = 1100.0) ->
     return np.fft.irfft(np.fft.rfft(x) * g, n).astype(np.float32)
 
 
-def _fftconv(x: np.ndarray, h: np.ndarray) -> np.ndarray:
+def fftconv(x: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """``x`` through the response ``h``, full length (unlike
+    exporter.channel.convolve, which keeps ``len(x)``): a stream keeps the tail
+    that rings on after a transmission."""
     from scipy import signal
 
     return signal.fftconvolve(x, h).astype(np.float32)   # full length: the tail rings on

@@ -137,7 +137,7 @@ def render(spec: Spec, tx) -> tuple[np.ndarray, dict]:
             w = ch.hard_clip(w, spec.clip)
         if rir:
             dry = ch.active_power(w)
-            w = S._fftconv(w, S.load_rir(rir))
+            w = S.fftconv(w, S.load_rir(rir))
             w = w * np.float32(np.sqrt(dry / max(ch.active_power(w), 1e-20)))
         pieces.append((pos, w))
         pos += dry_len + int(GAP_S * SR)
