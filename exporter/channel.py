@@ -479,9 +479,12 @@ class RoomBanks:
     val: list[np.ndarray]
 
 
-def room_banks(n_train: int, seed: int, n_val: int = 16, progress: bool = False) -> RoomBanks:
-    """The banks of ``--p-room`` (artoo-train and artoo-finetune-asr alike)."""
-    return RoomBanks(shoebox_bank(n_train, seed, progress=progress), shoebox_bank(n_val, seed + 500))
+def room_banks(n_train: int, seed: int, n_val: int = 16, progress: bool = False,
+               val_seed: int | None = None) -> RoomBanks:
+    """The banks of ``--p-room`` (artoo-train and artoo-finetune-asr alike).
+    The validation bank is drawn from ``val_seed`` (default ``seed``) + 500."""
+    vs = seed if val_seed is None else val_seed
+    return RoomBanks(shoebox_bank(n_train, seed, progress=progress), shoebox_bank(n_val, vs + 500))
 
 
 def sample_room_channel(rng: np.random.Generator, bank: list[np.ndarray]) -> ChannelParams:

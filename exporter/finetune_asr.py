@@ -283,6 +283,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=1, help="torch threads for the model maths")
     p.add_argument("--workers", type=int, default=1, help="data worker processes (0 = inline)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--val-seed", type=int, default=None,
+                   help="seed of the validation audio and rooms (default: --seed); give runs the same "
+                        "one to compare their validation CER")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--reset-best", action="store_true",
                    help="with --resume: forget the best validation so far (the validation sets changed)")
@@ -418,8 +421,14 @@ def room_banks(a: argparse.Namespace) -> tuple[list[np.ndarray] | None, list[np.
     (channel.room_banks); (None, None) without."""
     if a.p_room <= 0:
         return None, None
-    banks = ch.room_banks(a.rooms, a.seed, progress=not a.quiet)
+    banks = ch.room_banks(a.rooms, a.seed, progress=not a.quiet, val_seed=val_seed(a))
     return banks.train, banks.val
+
+
+def val_seed(a: argparse.Namespace) -> int:
+    """The validation sets' seed: --val-seed, else --seed (the behaviour of
+    every run before the option)."""
+    return a.seed if getattr(a, "val_seed", None) is None else int(a.val_seed)
 
 
 def build_validation(a: argparse.Namespace, tts: TTS, corpus: dict, fpts: list[int],
@@ -429,14 +438,15 @@ def build_validation(a: argparse.Namespace, tts: TTS, corpus: dict, fpts: list[i
     names several rates (fast_room also needs --p-room), the room set with
     --p-room, the busy set with --p-busy, the loud set with --p-loud, the mic
     set with --p-mic, the low set with --p-low, the far set with --p-far."""
+    seed = val_seed(a)
     rates = {}
     if len(fpts) > 1:
-        rates = {name: token_audio_cache(tts, corpus["val"][: a.val_size], a.seed + 3 + k, False, (f,))
+        rates = {name: token_audio_cache(tts, corpus["val"][: a.val_size], seed + 3 + k, False, (f,))
                  for k, (name, (f, kind)) in enumerate(RATE_CHANNELS.items())
                  if min(fpts) <= f <= max(fpts) and (kind != "room" or val_rooms)}
-    return validation_set(token_audio_cache(tts, corpus["val"][: a.val_size], a.seed + 1, False),
-                          token_audio_cache(tts, random_payloads(a.val_size, a.seed + 1000), a.seed + 2, False),
-                          token_audio_cache(tts, doubled_payloads(a.val_size, a.seed + 1000), a.seed + 5, False),
+    return validation_set(token_audio_cache(tts, corpus["val"][: a.val_size], seed + 1, False),
+                          token_audio_cache(tts, random_payloads(a.val_size, seed + 1000), seed + 2, False),
+                          token_audio_cache(tts, doubled_payloads(a.val_size, seed + 1000), seed + 5, False),
                           rate_caches=rates, rooms=val_rooms,
                           extra=[k for k, arg in OPTIONAL_VAL_SETS.items() if getattr(a, arg) > 0])
 

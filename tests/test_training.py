@@ -413,6 +413,25 @@ def test_validation_sets_draw_from_their_own_streams():
     assert firsts["busy"] != tuple(np.random.default_rng([11, len("busy")]).random(4))
 
 
+def test_val_seed_fixes_the_validation_rooms_whatever_the_training_seed():
+    """--val-seed: two runs with different --seed validate on the same rooms
+    (so their validation CER compares); without it the rooms follow --seed."""
+    import argparse
+
+    from exporter import channel as ch
+    from exporter.finetune_asr import build_parser, val_seed
+
+    a = build_parser().parse_args(["--checkpoint", "x.pt", "--seed", "5"])
+    assert a.val_seed is None and val_seed(a) == 5
+    assert val_seed(argparse.Namespace(seed=5, val_seed=9)) == 9
+    one = ch.room_banks(1, seed=3, n_val=2, val_seed=7)
+    other = ch.room_banks(1, seed=4, n_val=2, val_seed=7)
+    plain = ch.room_banks(1, seed=3, n_val=2)
+    assert all(np.array_equal(x, y) for x, y in zip(one.val, other.val))
+    assert not np.array_equal(one.train[0], other.train[0])
+    assert not np.array_equal(one.val[0], plain.val[0])
+
+
 def test_warm_started_room_cotraining_smoke(tmp_path):
     """--init takes both networks from a checkpoint; --p-room sends the waveform
     path through image-source rooms and adds the room validation row."""
