@@ -35,6 +35,11 @@ TEXTURE_KINDS = ("babble", "clicks", "hum", "bursts", "whine")
 # (a cheering crowd's shouting, a fan, a grinder), so that the band the
 # message is read in must shift to the octaves the noise leaves alone.
 BUSY_KINDS = ("crowd", "band")
+# Voiced talkers (sample_voiced_channel only): the other textures are shaped
+# noise, but a crowd that talks, shouts or cheers is mostly *voiced* sound,
+# harmonics of a gliding pitch under vowel formants, in the band the tokens
+# use and with the tonal structure a token has.
+VOICED_KINDS = ("voices",)
 
 
 def _bandpass(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -52,10 +57,46 @@ def _envelope(n: int, rate_hz: float, rng: np.random.Generator, depth: float = 1
     return 1.0 - depth + depth * env
 
 
-def texture_noise(n: int, kind: str, rng: np.random.Generator) -> np.ndarray:
-    """Unit-power non-stationary noise of one TEXTURE_KINDS kind (see there)."""
+def _formants(n: int, rng: np.random.Generator) -> np.ndarray:
+    """|H(f)| on rfft bins of a random vowel: three resonances (F1 300-900,
+    F2 900-2500, F3 2300-3400 Hz, bandwidths 60-200 Hz) over a floor."""
+    f = np.fft.rfftfreq(n, 1.0 / SR)
+    h = np.full_like(f, 0.05)
+    for lo, hi, gain in ((300, 900, 1.0), (900, 2500, 0.7), (2300, 3400, 0.4)):
+        fc, bw = rng.uniform(lo, hi), rng.uniform(60, 200)
+        h += gain / (1.0 + ((f - fc) / (bw / 2)) ** 2)
+    return h
+
+
+def voiced_talker(n: int, rng: np.random.Generator, f0_hz: tuple[float, float] = (110.0, 600.0)) -> np.ndarray:
+    """One talker or shouter: a glottal-like pulse train (a sawtooth, -6 dB per
+    octave, rounded off by the formants) whose pitch glides over half an
+    octave with 4-7 Hz vibrato, through one vowel's formants, gated into
+    syllables (3-7 Hz) and phrases. Unit power."""
     t = np.arange(n) / SR
-    if kind == "babble":      # several talkers: speech-band noise, syllabic AM
+    base = float(np.exp(rng.uniform(np.log(f0_hz[0]), np.log(f0_hz[1]))))
+    glide = (_envelope(n, rng.uniform(0.5, 3.0), rng) - 0.5) * rng.uniform(0.2, 1.0)
+    vib = rng.uniform(0.0, 0.03) * np.sin(2 * np.pi * rng.uniform(4, 7) * t + rng.uniform(0, 2 * np.pi))
+    f0 = base * 2.0 ** (glide + vib)
+    phase = np.cumsum(f0) / SR + rng.random()
+    src = 2.0 * (phase % 1.0) - 1.0
+    x = np.fft.irfft(np.fft.rfft(src) * _formants(n, rng), n)
+    gate = _envelope(n, rng.uniform(3, 7), rng) ** 2 * _envelope(n, rng.uniform(0.3, 1.0), rng, depth=0.8)
+    x = x * gate
+    return x / np.sqrt(np.mean(x**2) + 1e-12)
+
+
+def texture_noise(n: int, kind: str, rng: np.random.Generator) -> np.ndarray:
+    """Unit-power non-stationary noise of one TEXTURE_KINDS, BUSY_KINDS or
+    VOICED_KINDS kind (see there)."""
+    t = np.arange(n) / SR
+    if kind == "voices":      # 2-16 voiced talkers or shouters, some over a crowd's roar
+        x = sum(rng.uniform(0.3, 1.0) * voiced_talker(n, rng) for _ in range(int(rng.integers(2, 17))))
+        x = x / np.sqrt(np.mean(x**2) + 1e-12)
+        if rng.random() < 0.5:
+            roar = _bandpass(rng.standard_normal(n), 150, 5000) * _envelope(n, rng.uniform(0.2, 1.5), rng, depth=0.6)
+            x = x + rng.uniform(0.2, 0.7) * roar / np.sqrt(np.mean(roar**2) + 1e-12)
+    elif kind == "babble":      # several talkers: speech-band noise, syllabic AM
         x = sum(_bandpass(rng.standard_normal(n), 200, 3800) * _envelope(n, rng.uniform(3, 8), rng) ** 2
                 for _ in range(int(rng.integers(3, 9))))
     elif kind == "clicks":    # keyboard / dishes: decaying noise bursts at random times
@@ -105,7 +146,7 @@ def texture_noise(n: int, kind: str, rng: np.random.Generator) -> np.ndarray:
 def colored_noise(n: int, kind: str, rng: np.random.Generator) -> np.ndarray:
     """Unit-power noise; pink is 1/f and brown 1/f^2 in power, shaped by FFT.
     ``kind`` may also be one of TEXTURE_KINDS or BUSY_KINDS (texture_noise)."""
-    if kind in TEXTURE_KINDS or kind in BUSY_KINDS:
+    if kind in TEXTURE_KINDS or kind in BUSY_KINDS or kind in VOICED_KINDS:
         return texture_noise(n, kind, rng)
     if kind == "mixed":
         x = sum(colored_noise(n, k, rng) for k in NOISE_KINDS)
@@ -421,6 +462,17 @@ def sample_low_channel(rng: np.random.Generator) -> ChannelParams:
     p = _mild_channel(rng, p_room=0.2, p_drift=0.4)
     p.noise_kind = str(rng.choice(list(LOW_NOISE), p=list(LOW_NOISE.values())))
     p.snr_db = float(rng.uniform(-13, -4))
+    return p
+
+
+def sample_voiced_channel(rng: np.random.Generator) -> ChannelParams:
+    """A crowd that talks, shouts or cheers: voiced talkers (texture "voices",
+    some over a roar) at -10..6 dB, with the busy channel's mild room (30 %),
+    small speaker (50 %), speaker EQ and drift (30 %). The other channels'
+    talkers are shaped noise, with no pitch. No measured data is used here."""
+    p = _mild_channel(rng, p_room=0.3, p_drift=0.3, p_speaker=0.5)
+    p.noise_kind = "voices"
+    p.snr_db = float(rng.uniform(-10, 6))
     return p
 
 

@@ -16,6 +16,7 @@ textures), and with ``--p-room`` from channel.sample_room_channel
 ``--p-busy``/``--p-loud`` from the busy-place channels (sample_busy_channel),
 ``--p-low`` from noise louder than the message (sample_low_channel),
 ``--p-far`` from far, reverberant rooms (sample_far_channel),
+``--p-voiced`` from voiced talkers and shouters (sample_voiced_channel),
 and with ``--p-mic`` any item also through a microphone (channel.random_mic),
 cut and normalised as the receiver does (data.receive_window).
 
@@ -60,7 +61,8 @@ VAL_CHANNELS = ("train", "harsh", "rt60_1.2s", "random_ids", "doubled")
 RATE_CHANNELS = {"fast": (3, "train"), "slow": (9, "harsh"), "fast_room": (3, "room")}
 # Every validation set's name, in a fixed order: its index seeds the set's
 # channel draws, so no two sets share a random stream (new names go last).
-VAL_SET_NAMES = VAL_CHANNELS + ("room", "busy", "loud", "fast", "slow", "mic", "fast_room", "low", "far")
+VAL_SET_NAMES = VAL_CHANNELS + ("room", "busy", "loud", "fast", "slow", "mic", "fast_room", "low", "far",
+                                 "voiced")
 
 
 def validation_rng(seed: int, name: str) -> np.random.Generator:
@@ -134,6 +136,8 @@ def draw_channel(rng: np.random.Generator, kind: str, rooms: list[np.ndarray] | 
         return ch.sample_low_channel(rng)
     if kind == "far":
         return ch.sample_far_channel(rng)
+    if kind == "voiced":
+        return ch.sample_voiced_channel(rng)
     if kind == "mic":       # validation: the room channel, every item through a microphone
         return ch.random_mic(rng, ch.sample_room_channel(rng, rooms or []))
     if kind.startswith("rt60_"):
@@ -146,17 +150,20 @@ class Batches(torch.utils.data.IterableDataset):
 
     def __init__(self, cache: list, batch: int, seed: int, p_harsh: float,
                  p_room: float = 0.0, rooms: list[np.ndarray] | None = None, p_busy: float = 0.0,
-                 p_loud: float = 0.0, p_mic: float = 0.0, p_low: float = 0.0, p_far: float = 0.0):
+                 p_loud: float = 0.0, p_mic: float = 0.0, p_low: float = 0.0, p_far: float = 0.0,
+                 p_voiced: float = 0.0):
         self.cache, self.batch, self.seed, self.p_harsh = cache, batch, seed, p_harsh
         self.p_room, self.rooms, self.p_busy, self.p_loud = p_room, rooms or [], p_busy, p_loud
-        self.p_mic, self.p_low, self.p_far = p_mic, p_low, p_far
+        self.p_mic, self.p_low, self.p_far, self.p_voiced = p_mic, p_low, p_far, p_voiced
 
     def channel_kind(self, u: float) -> str:
         """The channel of an item drawn with u ~ U[0, 1): room, harsh, busy,
-        loud, low and far in turn take their fractions, the co-training channel
-        the rest (new kinds last, so that runs without them draw as before)."""
-        edges = np.cumsum([self.p_room, self.p_harsh, self.p_busy, self.p_loud, self.p_low, self.p_far])
-        return ("room", "harsh", "busy", "loud", "low", "far", "train")[int(np.searchsorted(edges, u, side="right"))]
+        loud, low, far and voiced in turn take their fractions, the co-training
+        channel the rest (new kinds last, so that runs without them draw as before)."""
+        edges = np.cumsum([self.p_room, self.p_harsh, self.p_busy, self.p_loud, self.p_low, self.p_far,
+                           self.p_voiced])
+        kinds = ("room", "harsh", "busy", "loud", "low", "far", "voiced", "train")
+        return kinds[int(np.searchsorted(edges, u, side="right"))]
 
     def __iter__(self):
         torch.set_num_threads(1)
@@ -182,7 +189,8 @@ class Batches(torch.utils.data.IterableDataset):
 
 # The validation sets a run adds with a channel fraction > 0, in their order in
 # the metrics: set name -> the run argument (also the channel kind drawn).
-OPTIONAL_VAL_SETS = {"busy": "p_busy", "loud": "p_loud", "mic": "p_mic", "low": "p_low", "far": "p_far"}
+OPTIONAL_VAL_SETS = {"busy": "p_busy", "loud": "p_loud", "mic": "p_mic", "low": "p_low", "far": "p_far",
+                     "voiced": "p_voiced"}
 
 
 def validation_set(cache: list, random_cache: list, doubled_cache: list, seed: int = 11,
@@ -197,7 +205,8 @@ def validation_set(cache: list, random_cache: list, doubled_cache: list, seed: i
     the training bank's), ``extra`` the OPTIONAL_VAL_SETS it names (draw_channel's
     kinds: "busy" sample_busy_channel, "loud" the same with channel.LOUD_NOISE,
     "mic" the room channel through channel.random_mic, "low"
-    sample_low_channel, "far" sample_far_channel), in OPTIONAL_VAL_SETS' order."""
+    sample_low_channel, "far" sample_far_channel, "voiced"
+    sample_voiced_channel), in OPTIONAL_VAL_SETS' order."""
     unknown = set(extra) - set(OPTIONAL_VAL_SETS)
     if unknown:
         raise ValueError(f"unknown validation sets: {sorted(unknown)}")
@@ -255,6 +264,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fraction of items from the far-room channel (channel.sample_far_channel: "
                         "RT60 0.5-3 s with the tail above the direct path, a head-like path tilt, "
                         "noise at 0..20 dB); adds a 'far' validation set")
+    p.add_argument("--p-voiced", type=float, default=0.0,
+                   help="fraction of items from the voiced-crowd channel (channel.sample_voiced_channel: "
+                        "talkers and shouters with pitch and formants, some over a roar, at -10..6 dB); "
+                        "adds a 'voiced' validation set")
     p.add_argument("--p-mic", type=float, default=0.0,
                    help="fraction of items, whatever their channel, that also pass through a "
                         "microphone (channel.random_mic: a tilt within the receiver equaliser's "
@@ -332,9 +345,10 @@ def check_args(a: argparse.Namespace) -> int | None:
     if not a.checkpoint.is_file():
         print(f"artoo-finetune-asr: checkpoint not found: {a.checkpoint}", file=sys.stderr)
         return 2
-    fracs = (a.p_harsh, a.p_room, a.p_busy, a.p_loud, a.p_low, a.p_far)
+    fracs = (a.p_harsh, a.p_room, a.p_busy, a.p_loud, a.p_low, a.p_far, a.p_voiced)
     if min(fracs) < 0 or sum(fracs) > 1 + 1e-9:
-        print(f"artoo-finetune-asr: --p-harsh + --p-room + --p-busy + --p-loud + --p-low + --p-far must lie in [0, 1], "
+        print(f"artoo-finetune-asr: --p-harsh + --p-room + --p-busy + --p-loud + --p-low + --p-far + --p-voiced "
+              f"must lie in [0, 1], "
               f"got {sum(fracs):g}",
               file=sys.stderr)
         return 2
@@ -437,7 +451,8 @@ def build_validation(a: argparse.Namespace, tts: TTS, corpus: dict, fpts: list[i
     doubled messages, the RATE_CHANNELS sets within the --fpt range when it
     names several rates (fast_room also needs --p-room), the room set with
     --p-room, the busy set with --p-busy, the loud set with --p-loud, the mic
-    set with --p-mic, the low set with --p-low, the far set with --p-far."""
+    set with --p-mic, the low set with --p-low, the far set with --p-far, the voiced set with
+    --p-voiced."""
     seed = val_seed(a)
     rates = {}
     if len(fpts) > 1:
@@ -455,7 +470,7 @@ def batch_stream(a: argparse.Namespace, cache: list, rooms: list[np.ndarray] | N
     """Endless training batches, inline (--workers 0) or from worker processes;
     seeded from seed + step, so a resumed run draws fresh ones."""
     data = Batches(cache, a.batch_size, a.seed + step, a.p_harsh, a.p_room, rooms, a.p_busy, a.p_loud,
-                   a.p_mic, a.p_low, a.p_far)
+                   a.p_mic, a.p_low, a.p_far, a.p_voiced)
     return iter(torch.utils.data.DataLoader(data, batch_size=None, num_workers=a.workers,
                                             persistent_workers=a.workers > 0) if a.workers else data)
 

@@ -332,6 +332,40 @@ def test_far_channel_rings_longer_than_the_direct_path(tmp_path):
     assert main(args + ["--p-low", "0.6"]) == 2
 
 
+def test_voiced_channel_is_pitched_talkers(tmp_path):
+    """The voiced texture is harmonic, unlike the shaped-noise babble (lower
+    spectral flatness in short frames), unit power; the voiced channel draws
+    it at -10..6 dB, takes its fraction after far (no --p-voiced: the old
+    draws), and artoo-finetune-asr adds a 'voiced' validation set."""
+    from exporter import channel as ch
+    from exporter.finetune_asr import Batches, main
+
+    def flatness(x):
+        fr = x[: len(x) // 512 * 512].reshape(-1, 512) * np.hanning(512)
+        p = np.abs(np.fft.rfft(fr, axis=1))[:, 10:112] ** 2 + 1e-12   # 300-3500 Hz
+        keep = p.sum(1) > 0.1 * np.median(p.sum(1))                   # voiced frames, not the gaps
+        return float(np.median(np.exp(np.log(p[keep]).mean(1)) / p[keep].mean(1)))
+
+    rng = np.random.default_rng(2)
+    voices = ch.colored_noise(3 * ch.SR, "voices", rng)
+    assert voices.dtype == np.float32 and abs(float(np.mean(voices.astype(np.float64) ** 2)) - 1) < 1e-3
+    one = ch.voiced_talker(3 * ch.SR, np.random.default_rng(4))
+    assert flatness(one) < 0.5 * flatness(ch.colored_noise(3 * ch.SR, "babble", np.random.default_rng(4)))
+    draws = [ch.sample_voiced_channel(rng) for _ in range(300)]
+    assert all(p.noise_kind == "voices" and -10 <= p.snr_db <= 6 for p in draws)
+    assert min(p.snr_db for p in draws) < -8 and max(p.snr_db for p in draws) > 4
+
+    b = Batches([], 1, 0, p_harsh=0.2, p_room=0.3, p_busy=0.1, p_loud=0.2, p_low=0.1, p_far=0.05, p_voiced=0.04)
+    assert [b.channel_kind(u) for u in (0.94, 0.96, 0.98, 0.995)] == ["far", "voiced", "voiced", "train"]
+    old = Batches([], 1, 0, p_harsh=0.2, p_room=0.3, p_busy=0.1, p_loud=0.2, p_low=0.1, p_far=0.05)
+    assert [old.channel_kind(u) for u in (0.94, 0.96, 0.98)] == ["far", "train", "train"]
+    args = one_step_finetune(tmp_path, "--p-voiced", "0.5")
+    assert main(args) == 0
+    val = metrics(tmp_path)[-1]["val"]
+    assert "voiced" in val and "far" not in val
+    assert main(args + ["--p-far", "0.6"]) == 2
+
+
 def test_microphone_response_tilts_and_colours(tmp_path):
     """channel.tilt makes the slope it is asked for (0 dB at the pivot, capped),
     random_mic stays within the equaliser's deadband, a channel without a
