@@ -307,6 +307,10 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     Condition("babble_-5dB", snr_db=-5.0, noise="babble"),
     Condition("bursts_-5dB", snr_db=-5.0, noise="bursts"),
     Condition("clicks_-5dB", snr_db=-5.0, noise="clicks"),
+    # Voiced talkers and shouters (exporter.channel.voiced_talker): a crowd
+    # that speaks or cheers, harmonic and tonal like the tokens themselves.
+    Condition("voices_0dB", snr_db=0.0, noise="voices"),
+    Condition("voices_-5dB", snr_db=-5.0, noise="voices"),
 ]}
 
 
