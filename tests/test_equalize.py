@@ -74,17 +74,18 @@ def test_ordinary_windows_are_left_exactly_alone(tts_windows):
 
 
 @needs_models
-@pytest.mark.parametrize("db", [-13.5, 16.0])
+@pytest.mark.parametrize("db", [-14.0, 16.0])
 def test_a_strongly_tilted_message_is_read_only_with_the_equaliser(tts_windows, db):
-    """An extreme mount (-13.5 or +16 dB/octave) at 20 dB white noise: the
+    """An extreme mount (-14 or +16 dB/octave) at 20 dB white noise: the
     equaliser reads all four messages, the receiver alone fewer. (Stage 6
     alone read at most 1 of 4 at +-12; stage 7, trained on microphone tilts
     within +-3 dB/octave, 2 at -12 and 3 at +12; stage 8 0 at -12 but all 4
     at +12 and +13, 3 at +14. Stage 14, trained on path tilts up to +-8
     dB/octave, reads all 4 alone at -13, -12 and +14, and 3 at -13.5 and at
     +15 to +18, so the test moved to -13.5 and +16: the equaliser's margin
-    is one message now. At -14 and +18 the equaliser's 15 dB cap is reached
-    and it no longer reads every message.)"""
+    is one message now. Stage 15 reads all 4 alone at -13.5 and 1 at -14, so
+    the test moved to -14. At -14.5 and beyond the equaliser's 15 dB cap is
+    reached and it no longer reads every message.)"""
     from edge_runtime import Receiver
     from exporter import channel as ch
 
