@@ -70,9 +70,9 @@ def _formants(n: int, rng: np.random.Generator) -> np.ndarray:
 
 def voiced_talker(n: int, rng: np.random.Generator, f0_hz: tuple[float, float] = (110.0, 600.0)) -> np.ndarray:
     """One talker or shouter: a glottal-like pulse train (a sawtooth, -6 dB per
-    octave, rounded off by the formants) whose pitch glides over half an
-    octave with 4-7 Hz vibrato, through one vowel's formants, gated into
-    syllables (3-7 Hz) and phrases. Unit power."""
+    octave, rounded off by the formants) whose pitch glides over up to an
+    octave with up to 3 % of 4-7 Hz vibrato, through one vowel's formants,
+    gated into syllables (3-7 Hz) and phrases. Unit power."""
     t = np.arange(n) / SR
     base = float(np.exp(rng.uniform(np.log(f0_hz[0]), np.log(f0_hz[1]))))
     glide = (_envelope(n, rng.uniform(0.5, 3.0), rng) - 0.5) * rng.uniform(0.2, 1.0)
@@ -145,7 +145,8 @@ def texture_noise(n: int, kind: str, rng: np.random.Generator) -> np.ndarray:
 
 def colored_noise(n: int, kind: str, rng: np.random.Generator) -> np.ndarray:
     """Unit-power noise; pink is 1/f and brown 1/f^2 in power, shaped by FFT.
-    ``kind`` may also be one of TEXTURE_KINDS or BUSY_KINDS (texture_noise)."""
+    ``kind`` may also be one of TEXTURE_KINDS, BUSY_KINDS or VOICED_KINDS
+    (texture_noise)."""
     if kind in TEXTURE_KINDS or kind in BUSY_KINDS or kind in VOICED_KINDS:
         return texture_noise(n, kind, rng)
     if kind == "mixed":
