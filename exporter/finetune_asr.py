@@ -442,7 +442,7 @@ def room_banks(a: argparse.Namespace) -> tuple[list[np.ndarray] | None, list[np.
 def val_seed(a: argparse.Namespace) -> int:
     """The validation sets' seed: --val-seed, else --seed (the behaviour of
     every run before the option)."""
-    return a.seed if getattr(a, "val_seed", None) is None else int(a.val_seed)
+    return a.seed if a.val_seed is None else a.val_seed
 
 
 def build_validation(a: argparse.Namespace, tts: TTS, corpus: dict, fpts: list[int],
