@@ -4,14 +4,19 @@ tests/helpers.py), and every test's sequence-number state kept out of $HOME.
 The checkout root and tests/ are on the test path through pyproject.toml
 ([tool.pytest.ini_options] pythonpath), so ``benchmarks`` and ``helpers``
 import without sys.path edits."""
+import atexit
 import os
+import shutil
 import tempfile
 
 import pytest
 
 # Set before any test (and any subprocess it starts) creates a Transmitter,
 # and before anything imports edge_runtime.
-os.environ.setdefault("ARTOO_STATE_DIR", tempfile.mkdtemp(prefix="artoo-test-state-"))
+# A directory this session made is removed when it ends (every test run left one in /tmp).
+if "ARTOO_STATE_DIR" not in os.environ:
+    os.environ["ARTOO_STATE_DIR"] = tempfile.mkdtemp(prefix="artoo-test-state-")
+    atexit.register(shutil.rmtree, os.environ["ARTOO_STATE_DIR"], True)
 
 from helpers import PSBundle, air_lock, loopback_status  # noqa: E402
 
