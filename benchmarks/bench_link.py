@@ -68,8 +68,13 @@ class OnAir:
     aborted: bool = False
 
     @property
+    def lead(self) -> int:
+        """Samples of lead silence (the profile's: fast speaks 50 ms)."""
+        return int(round(self.tr.abortable_s * SR)) if self.tr is not None else LEAD
+
+    @property
     def audible(self) -> tuple[int, int]:
-        return self.start + LEAD, self.start + len(self.audio) - TAIL
+        return self.start + self.lead, self.start + len(self.audio) - TAIL
 
 
 class Air:
@@ -147,7 +152,7 @@ def simulate(robots: list[Robot], air: Air, max_s: float, progress: bool = True)
                     lc.aborted = True
                     r.core.abort(lc.tr)
                     r.lead_check = None
-                elif t + STEP >= lc.start + LEAD:
+                elif t + STEP >= lc.start + lc.lead:
                     r.lead_check = None
             if r.current is None or r.current.finished:
                 if r.current is not None:

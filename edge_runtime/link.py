@@ -192,6 +192,10 @@ class Outgoing:
     ack_deadline_s: float | None = None
     on_air_until_s: float | None = None   # end of the latest try (its ACK is answered after it)
     repeated_audio: np.ndarray | None = field(default=None, repr=False)   # LinkTiming.last_try_copies
+    # the lead silence of ``audio`` and ``repeated_audio`` (their profiles'):
+    # fast speaks 50 ms, not the frame's 100 ms
+    lead_s: float = FRAME.lead_s
+    repeated_lead_s: float = FRAME.lead_s
     done: threading.Event = field(default_factory=threading.Event, repr=False)
 
     @property
@@ -358,7 +362,7 @@ class LinkCore:
         audio = self.tx.synthesize_ids(list(ids), to=to)
         out = Outgoing(ids=[int(i) for i in ids], to=to, reliable=bool(reliable), audio=audio,
                        seq=int(self.tx.last_seq), authenticated=self.tx.key is not None,
-                       submitted_s=self.now)
+                       submitted_s=self.now, lead_s=self._lead_s(self._tx_profile()))
         self.queue.append(out)
         return out
 
@@ -404,7 +408,8 @@ class LinkCore:
                 and not self._undecided_after(self.acks[0].after_s)):
             job = self.acks.popleft()
             log.debug("ACK to %d for seq %d", job.to, job.seq)
-            return self._start(Transmission(self._ack_wav(job), "ack", now, ack_job=job))
+            return self._start(Transmission(self._ack_wav(job), "ack", now, ack_job=job,
+                                            abortable_s=self._lead_s(ACK_PROFILE)))
         head = self._head()
         if head is None or head.state == "ack_wait":
             return None
@@ -495,7 +500,7 @@ class LinkCore:
 
     def _start(self, tr: Transmission) -> Transmission:
         self._talk_from = tr.start_s + tr.abortable_s
-        self._prev_own_chirp_s, self._own_chirp_s = self._own_chirp_s, tr.start_s + FRAME.lead_s
+        self._prev_own_chirp_s, self._own_chirp_s = self._own_chirp_s, tr.start_s + tr.abortable_s
         self._talk_until = tr.end_s
         self.stats["ack_tx" if tr.kind == "ack" else "data_tx"] += 1
         return tr
@@ -507,10 +512,10 @@ class LinkCore:
         out.state = "on_air"
         if out.first_on_air_s is None:
             out.first_on_air_s = now
-        audio = out.audio
+        audio, lead = out.audio, out.lead_s
         if out.tries == self.retries + 1 and self.retries and self.t.last_try_copies > 1:
-            audio = self._repeated_audio(out)
-        tr = Transmission(audio, "data", now, outgoing=out)
+            audio, lead = self._repeated_audio(out), out.repeated_lead_s
+        tr = Transmission(audio, "data", now, outgoing=out, abortable_s=lead)
         end = tr.end_s
         out.on_air_until_s = end
         if out.reliable:
@@ -533,20 +538,29 @@ class LinkCore:
         ``last_try_copies`` times, as the robust profile speaks it; its own
         audio if its profile repeats already or the models lack robust."""
         if out.repeated_audio is None:
-            prof = getattr(self.tx, "profile", ACK_PROFILE)
+            prof = self._tx_profile()
             if prof.copies >= self.t.last_try_copies or not self._robust_declared():
-                out.repeated_audio = out.audio
+                out.repeated_audio, out.repeated_lead_s = out.audio, out.lead_s
             else:
                 twice = replace(profiles.get("robust"), copies=self.t.last_try_copies,
                                 length_scale=prof.length_scale)
                 out.repeated_audio = self._synthesize_as(twice, self.tx.fec, out.ids, out.to, out.seq)
+                out.repeated_lead_s = self._lead_s(twice)
         return out.repeated_audio
+
+    def _tx_profile(self) -> profiles.Profile:
+        return getattr(self.tx, "profile", ACK_PROFILE)
+
+    def _lead_s(self, profile: profiles.Profile) -> float:
+        """The lead silence of a transmission spoken at ``profile``: the
+        window in which it can still yield, and where its chirp begins."""
+        return profile.frame_on(getattr(self.tx, "frame", FRAME)).lead_s
 
     def _synthesize_as(self, profile: profiles.Profile, fec: int, ids: Sequence[int],
                        to: int | None, seq: int) -> np.ndarray:
         """``ids`` framed with ``seq`` at ``fec`` and spoken at ``profile``,
         leaving the transmitter's own profile, FEC and last seq as they were."""
-        saved = (getattr(self.tx, "profile", ACK_PROFILE), self.tx.fec, self.tx.last_seq)
+        saved = (self._tx_profile(), self.tx.fec, self.tx.last_seq)
         self.tx.profile, self.tx.fec = profile, fec
         try:
             return self.tx.synthesize_ids(ids, to=to, seq=seq)

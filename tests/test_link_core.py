@@ -332,3 +332,32 @@ def test_ack_that_began_in_the_wait_is_awaited(bundle):
     assert ack.start / bl.SR < out.ack_deadline_s < (ack.start + len(ack.audio)) / bl.SR
     # ... and was waited for
     assert out.state == "acknowledged" and out.tries == 1
+
+
+@pytest.fixture(scope="module")
+def multirate():
+    return bl.load_bundle("models/multirate")
+
+
+def test_a_fast_sender_yields_only_in_its_own_lead(multirate):
+    """The fast profile speaks 50 ms of lead, not the frame's 100 ms: its
+    transmissions may be aborted only while nothing of theirs sounds, and its
+    own chirp, heard from 50 ms on, is its own voice. (The link took the
+    frame's lead for every profile, sensed its own chirp as another talker's
+    and aborted every try: 44 aborts and nothing sent on this air.)"""
+    from edge_runtime import profiles
+
+    rs = robots(multirate, [(2, vocab.encode(x)) for x in ("<STOP>", "<GO>", "<STOP>")])
+    for r in rs:
+        r.core.tx.profile = profiles.get("fast")
+    out = rs[0].core.submit(vocab.encode("<GO>"), to=2)
+    lead = int(round(out.lead_s * bl.SR))
+    assert out.lead_s == profiles.get("fast").lead_s
+    assert not out.audio[:lead].any() and out.audio[lead: lead + 160].any()
+    rs[0].core.queue.clear()
+    air = bl.Air(40.0, 0.0, 0)
+    bl.simulate(rs, air, 35.0, progress=False)
+    assert rs[0].core.stats["aborted"] == 0
+    assert [o.state for o in rs[0].sent] == ["acknowledged"] * 3
+    assert [m.text for _, m in rs[1].got] == ["<STOP>", "<GO>", "<STOP>"]
+    assert all(o.tr.abortable_s == out.lead_s for o in air.on_air if o.kind == "data")
