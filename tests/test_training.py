@@ -26,6 +26,21 @@ def one_step_finetune(tmp_path, *extra: str) -> list[str]:
             "--val-every", "1", "--workers", "0", "--quiet", "--out", str(tmp_path), *extra]
 
 
+def finetune_adds_val_set(tmp_path, flag: str, name: str, *extra: str, absent: str | None = None,
+                          over: tuple[str, ...] = ()) -> None:
+    """One fine-tune step with ``flag`` at 0.5 (plus ``extra``) runs and adds
+    the validation set ``name`` (and not ``absent``, a set only its own flag
+    adds); with ``over`` added the channel fractions pass 1: a usage error."""
+    from exporter.finetune_asr import main
+
+    args = one_step_finetune(tmp_path, flag, "0.5", *extra)
+    assert main(args) == 0
+    val = metrics(tmp_path)[-1]["val"]
+    assert name in val and (absent is None or absent not in val)
+    if over:
+        assert main(args + list(over)) == 2
+
+
 def test_mel_parity_numpy_torch():
     fe = TorchFrontEnd()
     rng = np.random.default_rng(0)
@@ -167,7 +182,6 @@ def test_room_channel_uses_its_bank(tmp_path):
     once (shoebox_bank), passes the small-speaker band, and reaches -10 dB;
     artoo-finetune-asr --p-room adds a 'room' validation set."""
     from exporter import channel as ch
-    from exporter.finetune_asr import main
 
     bank = ch.shoebox_bank(3, seed=5)
     assert len(bank) == 3 and all(h.dtype == np.float32 and abs(h).max() == pytest.approx(1.0) for h in bank)
@@ -179,10 +193,7 @@ def test_room_channel_uses_its_bank(tmp_path):
     x = np.sin(np.arange(8000) * 2 * np.pi * 100 / 16000).astype(np.float32) * 0.5
     quiet = ch.apply_channel(x, ch.ChannelParams(speaker=True), rng)
     assert np.sqrt(np.mean(quiet**2)) < 0.05 * np.sqrt(np.mean(x**2))   # 100 Hz: below the small speaker
-    args = one_step_finetune(tmp_path, "--p-room", "0.5", "--rooms", "2")
-    assert main(args) == 0
-    val = metrics(tmp_path)[-1]["val"]
-    assert "room" in val
+    finetune_adds_val_set(tmp_path, "--p-room", "room", "--rooms", "2")
 
 
 def test_busy_channel_is_loud_and_crowded(tmp_path):
@@ -193,7 +204,6 @@ def test_busy_channel_is_loud_and_crowded(tmp_path):
     from collections import Counter
 
     from exporter import channel as ch
-    from exporter.finetune_asr import main
 
     rng = np.random.default_rng(2)
     ps = [ch.sample_busy_channel(rng) for _ in range(1000)]
@@ -209,11 +219,7 @@ def test_busy_channel_is_loud_and_crowded(tmp_path):
     assert blocks.max() / blocks.min() > 1.5
     assert "crowd" not in ch.TEXTURE_KINDS
     assert all(ch.sample_harsh_channel(rng).noise_kind != "crowd" for _ in range(300))
-    args = one_step_finetune(tmp_path, "--p-busy", "0.5")
-    assert main(args) == 0
-    val = metrics(tmp_path)[-1]["val"]
-    assert "busy" in val
-    assert main(args[:-1] + ["0.8"]) == 2      # 0.5 harsh + 0.8 busy > 1
+    finetune_adds_val_set(tmp_path, "--p-busy", "busy", over=("--p-busy", "0.8"))   # 0.5 harsh + 0.8 busy > 1
 
 
 def test_loud_channel_puts_its_noise_in_one_band(tmp_path):
@@ -225,7 +231,7 @@ def test_loud_channel_puts_its_noise_in_one_band(tmp_path):
     from collections import Counter
 
     from exporter import channel as ch
-    from exporter.finetune_asr import Batches, main
+    from exporter.finetune_asr import Batches
 
     rng = np.random.default_rng(3)
     f = np.fft.rfftfreq(48_000, 1.0 / ch.SR)
@@ -252,11 +258,8 @@ def test_loud_channel_puts_its_noise_in_one_band(tmp_path):
         ["room", "room", "harsh", "harsh", "busy", "loud", "loud", "train", "train"]
     old = Batches([], 1, 0, p_harsh=0.2, p_room=0.3, p_busy=0.1)      # no --p-loud: as before
     assert [old.channel_kind(u) for u in (0.59, 0.6, 0.99)] == ["busy", "train", "train"]
-    args = one_step_finetune(tmp_path, "--p-loud", "0.5")
-    assert main(args) == 0
-    val = metrics(tmp_path)[-1]["val"]
-    assert "loud" in val and "busy" not in val
-    assert main(args + ["--p-busy", "0.4"]) == 2      # 0.5 harsh + 0.5 loud + 0.4 busy > 1
+    # 0.5 harsh + 0.5 loud + 0.4 busy > 1
+    finetune_adds_val_set(tmp_path, "--p-loud", "loud", absent="busy", over=("--p-busy", "0.4"))
 
 
 def test_low_channel_puts_the_noise_above_the_message(tmp_path):
@@ -267,7 +270,7 @@ def test_low_channel_puts_the_noise_above_the_message(tmp_path):
     from collections import Counter
 
     from exporter import channel as ch
-    from exporter.finetune_asr import Batches, main
+    from exporter.finetune_asr import Batches
 
     rng = np.random.default_rng(5)
     draws = [ch.sample_low_channel(rng) for _ in range(400)]
@@ -278,11 +281,7 @@ def test_low_channel_puts_the_noise_above_the_message(tmp_path):
     assert [b.channel_kind(u) for u in (0.79, 0.8, 0.94, 0.96)] == ["loud", "low", "low", "train"]
     old = Batches([], 1, 0, p_harsh=0.2, p_room=0.3, p_busy=0.1, p_loud=0.2)
     assert [old.channel_kind(u) for u in (0.79, 0.8, 0.94)] == ["loud", "train", "train"]
-    args = one_step_finetune(tmp_path, "--p-low", "0.5")
-    assert main(args) == 0
-    val = metrics(tmp_path)[-1]["val"]
-    assert "low" in val and "loud" not in val
-    assert main(args + ["--p-loud", "0.6"]) == 2
+    finetune_adds_val_set(tmp_path, "--p-low", "low", absent="loud", over=("--p-loud", "0.6"))
 
 
 def test_far_channel_rings_longer_than_the_direct_path(tmp_path):
@@ -291,7 +290,7 @@ def test_far_channel_rings_longer_than_the_direct_path(tmp_path):
     after low (no --p-far: the old draws), and artoo-finetune-asr adds a 'far'
     validation set."""
     from exporter import channel as ch
-    from exporter.finetune_asr import Batches, main
+    from exporter.finetune_asr import Batches
 
     rng = np.random.default_rng(6)
     draws = [ch.sample_far_channel(rng) for _ in range(400)]
@@ -325,11 +324,7 @@ def test_far_channel_rings_longer_than_the_direct_path(tmp_path):
     assert [b.channel_kind(u) for u in (0.89, 0.91, 0.94, 0.96)] == ["low", "far", "far", "train"]
     old = Batches([], 1, 0, p_harsh=0.2, p_room=0.3, p_busy=0.1, p_loud=0.2, p_low=0.1)
     assert [old.channel_kind(u) for u in (0.89, 0.91, 0.96)] == ["low", "train", "train"]
-    args = one_step_finetune(tmp_path, "--p-far", "0.5")
-    assert main(args) == 0
-    val = metrics(tmp_path)[-1]["val"]
-    assert "far" in val and "low" not in val
-    assert main(args + ["--p-low", "0.6"]) == 2
+    finetune_adds_val_set(tmp_path, "--p-far", "far", absent="low", over=("--p-low", "0.6"))
 
 
 def test_voiced_channel_is_pitched_talkers(tmp_path):
@@ -338,7 +333,7 @@ def test_voiced_channel_is_pitched_talkers(tmp_path):
     it at -10..6 dB, takes its fraction after far (no --p-voiced: the old
     draws), and artoo-finetune-asr adds a 'voiced' validation set."""
     from exporter import channel as ch
-    from exporter.finetune_asr import Batches, main
+    from exporter.finetune_asr import Batches
 
     def flatness(x):
         fr = x[: len(x) // 512 * 512].reshape(-1, 512) * np.hanning(512)
@@ -359,11 +354,7 @@ def test_voiced_channel_is_pitched_talkers(tmp_path):
     assert [b.channel_kind(u) for u in (0.94, 0.96, 0.98, 0.995)] == ["far", "voiced", "voiced", "train"]
     old = Batches([], 1, 0, p_harsh=0.2, p_room=0.3, p_busy=0.1, p_loud=0.2, p_low=0.1, p_far=0.05)
     assert [old.channel_kind(u) for u in (0.94, 0.96, 0.98)] == ["far", "train", "train"]
-    args = one_step_finetune(tmp_path, "--p-voiced", "0.5")
-    assert main(args) == 0
-    val = metrics(tmp_path)[-1]["val"]
-    assert "voiced" in val and "far" not in val
-    assert main(args + ["--p-far", "0.6"]) == 2
+    finetune_adds_val_set(tmp_path, "--p-voiced", "voiced", absent="far", over=("--p-far", "0.6"))
 
 
 def test_microphone_response_tilts_and_colours(tmp_path):
@@ -372,7 +363,6 @@ def test_microphone_response_tilts_and_colours(tmp_path):
     microphone is untouched, and artoo-finetune-asr --p-mic adds a 'mic'
     validation set and refuses a fraction outside [0, 1]."""
     from exporter import channel as ch
-    from exporter.finetune_asr import main
 
     rng = np.random.default_rng(4)
     x = rng.standard_normal(64_000).astype(np.float32)
@@ -390,11 +380,7 @@ def test_microphone_response_tilts_and_colours(tmp_path):
     p = ch.ChannelParams(gain_db=-3.0)
     assert np.array_equal(ch.apply_channel(x, p, rng), (x * 10 ** (-3 / 20)).astype(np.float32))
     assert not np.allclose(ch.apply_channel(x, ch.random_mic(rng, ch.ChannelParams()), rng), x)
-    args = one_step_finetune(tmp_path, "--p-mic", "0.5")
-    assert main(args) == 0
-    val = metrics(tmp_path)[-1]["val"]
-    assert "mic" in val
-    assert main(args[:-1] + ["1.5"]) == 2
+    finetune_adds_val_set(tmp_path, "--p-mic", "mic", over=("--p-mic", "1.5"))
 
 
 def test_finetune_asr_ema_validates_and_ships_the_average(tmp_path):
