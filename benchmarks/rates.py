@@ -32,6 +32,7 @@ from edge_runtime.seqstate import SeqStore  # noqa: E402
 LONG_TEXT = ("robot two, please move 3.5 m forward, then stop and report: battery ok? "
              "the quick brown fox jumps over the lazy dog and back again to the dock")[:140]
 SHORT = (8, 16)
+MULTIRATE = REPO / "models" / "multirate"
 
 
 def short_messages(n: int, seed: int) -> list[list[int]]:
@@ -59,7 +60,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="rates", description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=60, help="short messages (default 60)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--models", default=None)
+    ap.add_argument("--models", default=str(MULTIRATE),
+                    help="models directory (default models/multirate: the shipped TTS, and a receiver "
+                         "that decodes every profile; a profile the models do not decode is skipped)")
     ap.add_argument("--json", metavar="FILE")
     a = ap.parse_args(argv)
     from edge_runtime import Transmitter
@@ -71,7 +74,11 @@ def main(argv: list[str] | None = None) -> int:
     bundle = S.load_bundle(a.models)
     rows = []
     for name in profiles.PROFILES:
-        tx = Transmitter(bundle=bundle, profile=name, seq_store=SeqStore(persist=False, start=0))
+        try:
+            tx = Transmitter(bundle=bundle, profile=name, seq_store=SeqStore(persist=False, start=0))
+        except profiles.ProfileError as e:
+            print(f"rates: skipped: {e}", file=sys.stderr)
+            continue
         secs = sum(artoo_seconds(tx, m) for m in msgs)
         long_s = artoo_seconds(tx, long_ids)
         rows.append(dict(link=f"artoo-{name}", short_s=secs, symbols_per_s=n_sym / secs,
