@@ -23,8 +23,12 @@ from .seqstate import SeqStore
 log = logging.getLogger(__name__)
 
 PEAK = 0.9  # token audio is peak-normalised to this (the training channel assumes it)
+# Silence between the segments of one message, as between robust's copies
+# (profiles.COPY_GAP_S): each segment keeps its own lead and tail, and the
+# receiver finalises one before the next one's chirp.
+SEGMENT_GAP_S = 0.1
 
-__all__ = ["Transmitter", "PEAK"]
+__all__ = ["Transmitter", "PEAK", "SEGMENT_GAP_S"]
 
 
 def _peak_normalize(x: np.ndarray, peak: float = PEAK) -> np.ndarray:
@@ -128,7 +132,7 @@ class Transmitter:
         self.last_seq = f.seq
         return f.segments
 
-    def synthesize_ids(self, ids: Sequence[int], gap_s: float = 0.3, to: int | None = None,
+    def synthesize_ids(self, ids: Sequence[int], gap_s: float = SEGMENT_GAP_S, to: int | None = None,
                        seq: int | None = None) -> np.ndarray:
         """Payload ids (4, 6..127) -> all segments' audio, ``gap_s`` silence between them."""
         if gap_s < 0:
@@ -136,7 +140,7 @@ class Transmitter:
         segs = self.segments(ids, to=to, seq=seq)
         return self.segments_audio(segs, gap_s)
 
-    def segments_audio(self, segs: Sequence[Sequence[int]], gap_s: float = 0.3) -> np.ndarray:
+    def segments_audio(self, segs: Sequence[Sequence[int]], gap_s: float = SEGMENT_GAP_S) -> np.ndarray:
         """Every segment's transmission, ``gap_s`` of silence between segments;
         a profile with ``copies`` > 1 speaks each segment that many times,
         ``profiles.COPY_GAP_S`` apart (the receiver averages failed copies)."""
@@ -155,7 +159,7 @@ class Transmitter:
                   sum(len(p) for p in parts) / self.sample_rate)
         return np.concatenate(parts).astype(np.float32)
 
-    def synthesize(self, text: str, gap_s: float = 0.3, to: int | None = None) -> np.ndarray:
+    def synthesize(self, text: str, gap_s: float = SEGMENT_GAP_S, to: int | None = None) -> np.ndarray:
         """Text -> whole transmission (float32, 16 kHz); ``to``: destination
         robot id (default broadcast). The sequence number used is
         ``self.last_seq`` afterwards.

@@ -80,6 +80,11 @@ def test_transmitter_segments_and_gap(tx):
     a = tx.synthesize_ids(ids, gap_s=0.3, seq=9)
     b = tx.synthesize_ids(ids, gap_s=0.8, seq=9)
     assert len(b) - len(a) == (n_seg - 1) * int(0.5 * SR)
+    # by default segments follow 0.1 s apart, as robust's copies do
+    from edge_runtime.profiles import COPY_GAP_S
+    from edge_runtime.transmitter import SEGMENT_GAP_S
+    assert SEGMENT_GAP_S == COPY_GAP_S == 0.1
+    assert len(a) - len(tx.synthesize_ids(ids, seq=9)) == (n_seg - 1) * int(0.2 * SR)
     assert len(preamble.find_preambles(np.concatenate([a, silence(2.0)]))) == n_seg
 
 
