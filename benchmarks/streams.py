@@ -367,8 +367,10 @@ class Synth:
     object, not the state file), so a stream's audio does not depend on what
     else the process or the machine sent before."""
 
-    def __init__(self, tx: Any) -> None:
+    def __init__(self, tx: Any, gap_s: float | None = None) -> None:
         self.tx = tx
+        # silence between the segments of a message (None: the transmitter's default)
+        self.gap_s = gap_s
         prof = getattr(tx, "profile", None)
         self.frame = prof.frame if prof is not None else FRAME
         self._cache: dict[tuple[int, ...], tuple[np.ndarray, int]] = {}
@@ -379,7 +381,8 @@ class Synth:
         key = tuple(self.tx.encode(ids) if isinstance(ids, str) else ids)
         hit = self._cache.get(key)
         if hit is None:
-            wav = self.tx.synthesize_ids(list(key), seq=self._next_seq)
+            gap = {} if self.gap_s is None else {"gap_s": self.gap_s}
+            wav = self.tx.synthesize_ids(list(key), seq=self._next_seq, **gap)
             self._next_seq = self.tx.last_seq + 1
             end = len(wav) - int(round(self.frame.tail_s * SR))   # the transmission's tail
             hit = (wav, end)
@@ -387,8 +390,14 @@ class Synth:
         return hit
 
 
-def build_stream(synth: Synth, texts: Sequence[str], cond: Condition, seed: int = 0) -> Stream:
-    """Clean transmissions with random gaps -> the condition's channel."""
+def build_stream(synth: Synth, texts: Sequence[str], cond: Condition, seed: int = 0,
+                 noise_len_s: float | None = None) -> Stream:
+    """Clean transmissions with random gaps -> the condition's channel.
+
+    The noise is drawn for the stream's length, so streams of different
+    lengths (another segment gap, another profile) hear different
+    realisations of it; ``noise_len_s`` draws it for that many seconds
+    instead and cuts it to the stream, so that they hear the same one."""
     from exporter import channel as ch
 
     # Seeded per (seed, condition name): the same stream every run and process.
@@ -439,12 +448,18 @@ def build_stream(synth: Synth, texts: Sequence[str], cond: Condition, seed: int 
     sources = sorted({s.rir for s in sent if s.rir})
     if cond.snr_db is not None:
         ps = ch.active_power(x)
+        n = len(x)
+        if noise_len_s is not None:
+            n = int(round(noise_len_s * SR))
+            if n < len(x):
+                raise ValueError(f"noise_len_s {noise_len_s} s is shorter than the stream ({len(x) / SR:.1f} s)")
         if cond.noise == "real":
             loop = NoiseLoop(rng, [cond.noise_file] if cond.noise_file else None)
-            noise = loop.read(len(x))
+            noise = loop.read(n)
             sources += sorted(loop.used)
         else:
-            noise = ch.colored_noise(len(x), cond.noise, rng)
+            noise = ch.colored_noise(n, cond.noise, rng)
+        noise = noise[: len(x)]
         x = (x + noise * np.float32(np.sqrt(ps / 10 ** (cond.snr_db / 10)))).astype(np.float32)
     return Stream(x, sent, cond, seed, sources)
 
@@ -574,10 +589,10 @@ def load_bundle(models_dir: str | None = None, threads: int = 1) -> Any:
 
 
 def run_condition(bundle: Any, synth: Synth, texts: Sequence[str], cond: Condition,
-                  seed: int = 0) -> dict:
+                  seed: int = 0, noise_len_s: float | None = None) -> dict:
     from edge_runtime import Receiver
 
-    stream = build_stream(synth, texts, cond, seed)
+    stream = build_stream(synth, texts, cond, seed, noise_len_s)
     rx = Receiver(bundle=bundle)
     t0 = time.perf_counter()
     got = receive(rx, stream.wav)
@@ -614,26 +629,30 @@ def run_noise_only(bundle: Any, seconds: float = 60.0, seed: int = 0) -> dict:
 def run_all(n: int = 100, seed: int = 0, models_dir: str | None = None,
             conditions: Sequence[str] | None = None, noise_s: float = 60.0,
             bundle: Any = None, log: Any = None, fec: int | None = None,
-            random_frac: float = 0.5, profile: str = "normal") -> dict:
+            random_frac: float = 0.5, profile: str = "normal", segment_gap_s: float | None = None,
+            noise_len_s: float | None = None) -> dict:
     from edge_runtime import Transmitter
+    from edge_runtime.transmitter import SEGMENT_GAP_S
 
     bundle = bundle if bundle is not None else load_bundle(models_dir)
     tx = Transmitter(bundle=bundle, fec=fec, profile=profile)
     fec = tx.fec
-    synth = Synth(tx)
+    segment_gap_s = SEGMENT_GAP_S if segment_gap_s is None else float(segment_gap_s)
+    synth = Synth(tx, segment_gap_s)
     texts = test_payloads(n, seed, random_frac=random_frac)
     results = []
     for cond in resolve_conditions(conditions):
         name = cond.name
         t0 = time.perf_counter()
-        r = run_condition(bundle, synth, texts, cond, seed)
+        r = run_condition(bundle, synth, texts, cond, seed, noise_len_s)
         results.append(r)
         if log:
             log(f"  {name}: EM {r['em_rate']:.1%}, wrong-valid {r['wrong_valid']}, "
                 f"{time.perf_counter() - t0:.0f} s")
     noise = run_noise_only(bundle, noise_s, seed) if noise_s > 0 else None
     models = getattr(bundle, "manifest", {}) or {}
-    return dict(n=n, seed=seed, fec=fec, profile=tx.profile.name, random_frac=random_frac, models=str(getattr(bundle, "models_dir", "")),
+    return dict(n=n, seed=seed, fec=fec, profile=tx.profile.name, random_frac=random_frac,
+                segment_gap_s=segment_gap_s, noise_len_s=noise_len_s, models=str(getattr(bundle, "models_dir", "")),
                 checkpoint=(models.get("checkpoint") or {}), provenance=getattr(bundle, "provenance", None),
                 conditions=results, noise=noise)
 
@@ -711,9 +730,17 @@ def main(argv: list[str] | None = None) -> int:
                     help="transmitter FEC level (default: the profile's)")
     ap.add_argument("--random-frac", type=float, default=0.5,
                     help="share of uniformly random payloads beside corpus messages (default 0.5)")
+    ap.add_argument("--segment-gap", type=float, default=None, metavar="S",
+                    help="silence between the segments of a message (default: the transmitter's, 0.1 s)")
+    ap.add_argument("--noise-len-s", type=float, default=None, metavar="S",
+                    help="draw each row's noise for S seconds and cut it to the stream, so that streams "
+                         "of different lengths (another --segment-gap) hear the same realisation "
+                         "(default: drawn for the stream's length)")
     ap.add_argument("--json", metavar="FILE", help="also write the full results as JSON")
     ap.add_argument("-q", "--quiet", action="store_true")
     a = ap.parse_args(argv)
+    if a.segment_gap is not None and a.segment_gap < 0:
+        ap.error(f"--segment-gap must be >= 0, got {a.segment_gap}")
     conds = [c.strip() for c in a.conditions.split(",")] if a.conditions else None
     try:
         resolve_conditions(conds)
@@ -721,8 +748,12 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"unknown condition {e}; choose from {', '.join(CONDITIONS)}, real_0dB[:name]")
     log = None if a.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     t0 = time.perf_counter()
-    res = run_all(a.n, a.seed, a.models, conds, a.noise_s, log=log, fec=a.fec,
-                  random_frac=a.random_frac, profile=a.profile)
+    try:
+        res = run_all(a.n, a.seed, a.models, conds, a.noise_s, log=log, fec=a.fec,
+                      random_frac=a.random_frac, profile=a.profile, segment_gap_s=a.segment_gap,
+                      noise_len_s=a.noise_len_s)
+    except ValueError as e:          # e.g. a --noise-len-s shorter than a stream
+        ap.error(str(e))
     res["wall_s"] = time.perf_counter() - t0
     print(format_report(res))
     if a.json:

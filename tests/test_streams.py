@@ -81,6 +81,30 @@ def test_one_room_condition_sends_every_message_through_that_room(ps_synth):
 
 
 
+def test_a_fixed_noise_length_shares_the_realisation_across_segment_gaps(ps_bundle):
+    """--noise-len-s: streams of different lengths (two segment gaps) hear the
+    same noise, up to the SNR's scale; drawn for the stream's length, they do not."""
+    from edge_runtime import Transmitter
+
+    tx = Transmitter(bundle=ps_bundle)
+    texts = ["the quick brown fox jumps over the lazy dog, then <GOTO> 42 and <STOP>; "
+             "battery at 87 percent, all systems nominal, over and out"] * 2
+    cond = S.CONDITIONS["mixed_5dB"]
+    lead = int(S.LEAD_IN_S * S.SR) - 1600        # noise alone, before the first transmission
+
+    def lead_in(gap, noise_len_s):
+        st = S.build_stream(S.Synth(tx, gap), texts, cond, seed=3, noise_len_s=noise_len_s)
+        return len(st.wav), st.wav[:lead]
+
+    (n3, a), (n1, b) = lead_in(0.3, 120.0), lead_in(0.1, 120.0)
+    assert n3 > n1                                # the segments really are closer
+    assert np.corrcoef(a, b)[0, 1] > 0.999
+    (_, c), (_, d) = lead_in(0.3, None), lead_in(0.1, None)
+    assert abs(np.corrcoef(c, d)[0, 1]) < 0.5
+    with pytest.raises(ValueError, match="shorter than the stream"):
+        lead_in(0.1, 1.0)
+
+
 def test_a_one_file_choice_without_its_switch_is_refused():
     with pytest.raises(ValueError, match="room_file needs room=True"):
         S.Condition("x", room_file=S.rir_files()[0])
