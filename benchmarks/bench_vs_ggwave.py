@@ -156,6 +156,13 @@ def format_report(res: dict) -> str:
         for a in art:
             behind = [f"{c} ({100 * by[a][c]['em_rate']:.0f} vs {max(100 * by[g][c]['em_rate'] for g in gg):.0f})"
                       for c in res["conditions"] if by[a][c]["em_rate"] < max(by[g][c]["em_rate"] for g in gg)]
+            # a room row can win overall and still lose in one room
+            for c in res["conditions"]:
+                rooms = by[a][c].get("per_room_em") or {}
+                for room, em in rooms.items():
+                    best = max(by[g][c].get("per_room_em", {}).get(room, 0.0) for g in gg)
+                    if em < best:
+                        behind.append(f"{c}:{Path(room).stem} ({100 * em:.0f} vs {100 * best:.0f})")
             lines.append(f"{a} delivers less than the best GGWave protocol on: " + (", ".join(behind) or "none"))
     wrong = {n: sum(r["wrong_valid"] for r in by[n].values()) for n in names}
     lines.append("wrong valid over all rows: " + ", ".join(f"{n} {v}" for n, v in wrong.items()))

@@ -147,3 +147,19 @@ def test_bench_vs_ggwave_merges_runs_and_draws(tmp_path):
     assert "artoo-normal delivers less than the best GGWave protocol on: real_0dB:x (70 vs 100)" in text
     B.plot(m, tmp_path / "p.png")
     assert (tmp_path / "p.png").stat().st_size > 10_000
+
+
+def test_bench_vs_ggwave_names_a_room_lost_inside_a_row_won():
+    """A room row can win overall and still lose in one room: the summary names that room."""
+    from benchmarks import bench_vs_ggwave as B
+
+    def row(em, rooms):
+        return dict(condition="room_real_10dB", n=10, em=em, em_rate=em / 10, wrong_valid=0, per_room_em=rooms)
+
+    res = dict(n=10, seed=0, symbols=50, conditions=["room_real_10dB"], describe={"room_real_10dB": ""},
+               systems=[dict(system="artoo-robust", symbols_per_s=2.0,
+                             rows=[row(9, {"rir/hall.wav": 1.0, "rir/seminar.wav": 0.8})]),
+                        dict(system="ggwave-normal", symbols_per_s=7.0,
+                             rows=[row(8, {"rir/hall.wav": 0.6, "rir/seminar.wav": 1.0})])])
+    text = B.format_report(res)
+    assert "artoo-robust delivers less than the best GGWave protocol on: room_real_10dB:seminar (80 vs 100)" in text
