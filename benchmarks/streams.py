@@ -63,6 +63,7 @@ if not __package__ and str(REPO) not in sys.path:  # run as a script (python ben
 from edge_runtime import vocab  # noqa: E402
 from edge_runtime.audio_io import load_wav  # noqa: E402
 from edge_runtime.config import AUDIO, FRAME  # noqa: E402
+from edge_runtime.transmitter import SEGMENT_GAP_S  # noqa: E402
 
 SR = AUDIO.sample_rate
 CHUNK_S = 0.1
@@ -367,10 +368,9 @@ class Synth:
     object, not the state file), so a stream's audio does not depend on what
     else the process or the machine sent before."""
 
-    def __init__(self, tx: Any, gap_s: float | None = None) -> None:
+    def __init__(self, tx: Any, gap_s: float = SEGMENT_GAP_S) -> None:
         self.tx = tx
-        # silence between the segments of a message (None: the transmitter's default)
-        self.gap_s = gap_s
+        self.gap_s = float(gap_s)      # silence between the segments of a message
         prof = getattr(tx, "profile", None)
         self.frame = prof.frame if prof is not None else FRAME
         self._cache: dict[tuple[int, ...], tuple[np.ndarray, int]] = {}
@@ -381,8 +381,7 @@ class Synth:
         key = tuple(self.tx.encode(ids) if isinstance(ids, str) else ids)
         hit = self._cache.get(key)
         if hit is None:
-            gap = {} if self.gap_s is None else {"gap_s": self.gap_s}
-            wav = self.tx.synthesize_ids(list(key), seq=self._next_seq, **gap)
+            wav = self.tx.synthesize_ids(list(key), seq=self._next_seq, gap_s=self.gap_s)
             self._next_seq = self.tx.last_seq + 1
             end = len(wav) - int(round(self.frame.tail_s * SR))   # the transmission's tail
             hit = (wav, end)
@@ -632,7 +631,6 @@ def run_all(n: int = 100, seed: int = 0, models_dir: str | None = None,
             random_frac: float = 0.5, profile: str = "normal", segment_gap_s: float | None = None,
             noise_len_s: float | None = None) -> dict:
     from edge_runtime import Transmitter
-    from edge_runtime.transmitter import SEGMENT_GAP_S
 
     bundle = bundle if bundle is not None else load_bundle(models_dir)
     tx = Transmitter(bundle=bundle, fec=fec, profile=profile)
