@@ -58,11 +58,12 @@ VAL_CHANNELS = ("train", "harsh", "rt60_1.2s", "random_ids", "doubled")
 # Validation sets spoken at another rate than the shipped chip (--fpt): name ->
 # (frames per token, channel kind). A run validates the rates within its
 # --fpt range only, and the room-kind ones with --p-room.
-RATE_CHANNELS = {"fast": (3, "train"), "slow": (9, "harsh"), "fast_room": (3, "room")}
+RATE_CHANNELS = {"fast": (3, "train"), "slow": (9, "harsh"), "fast_room": (3, "room"),
+                 "fastest": (2, "train")}
 # Every validation set's name, in a fixed order: its index seeds the set's
 # channel draws, so no two sets share a random stream (new names go last).
 VAL_SET_NAMES = VAL_CHANNELS + ("room", "busy", "loud", "fast", "slow", "mic", "fast_room", "low", "far",
-                                 "voiced")
+                                 "voiced", "fastest")
 
 
 def validation_rng(seed: int, name: str) -> np.random.Generator:
@@ -276,7 +277,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cache", type=int, default=2000, help="training messages whose audio is cached")
     p.add_argument("--random-frac", type=float, default=0.4,
                    help="fraction of the cached messages that are uniformly random payloads (random_payloads)")
-    p.add_argument("--time-stride", type=int, choices=(2, 4), default=None,
+    p.add_argument("--time-stride", type=int, choices=(1, 2, 4), default=None,
                    help="mel frames per CTC frame of the adapted ASR (default: the checkpoint's); "
                         "2 warm-starts from a stride-4 checkpoint")
     p.add_argument("--fpt", default=str(AUDIO.frames_per_token),

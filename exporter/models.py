@@ -43,7 +43,7 @@ class ASRConfig:
     blocks: int = 4
     kernel: int = 15
     dropout: float = 0.1
-    # Mel frames per CTC frame: 4 (40 ms, the paper's) or 2 (20 ms). A token
+    # Mel frames per CTC frame: 4 (40 ms, the paper's), 2 (20 ms) or 1 (10 ms). A token
     # needs at least one CTC frame, a doubled token two plus a blank, so the
     # shortest chip a receiver can read is set here (edge_runtime.profiles).
     time_stride: int = 4
@@ -190,12 +190,13 @@ class ASR(nn.Module):
         super().__init__()
         self.cfg = cfg
         c = cfg.sub_channels
-        if cfg.time_stride not in (2, 4):
-            raise ValueError(f"time_stride must be 2 or 4, got {cfg.time_stride}")
-        # The second conv keeps its kernel either way, so a stride-4
-        # checkpoint warm-starts a stride-2 receiver weight for weight.
+        if cfg.time_stride not in (1, 2, 4):
+            raise ValueError(f"time_stride must be 1, 2 or 4, got {cfg.time_stride}")
+        # The convs keep their kernels whatever the stride, so a receiver of
+        # one stride warm-starts another weight for weight.
+        t1 = 1 if cfg.time_stride == 1 else 2
         t2 = 2 if cfg.time_stride == 4 else 1
-        self.sub = nn.Sequential(nn.Conv2d(1, c, 3, stride=2, padding=1), nn.GELU(),
+        self.sub = nn.Sequential(nn.Conv2d(1, c, 3, stride=(t1, 2), padding=1), nn.GELU(),
                                  nn.Conv2d(c, c, 3, stride=(t2, 2), padding=1), nn.GELU())
         f = ((cfg.n_mels + 1) // 2 + 1) // 2
         self.sub_proj = nn.Linear(c * f, cfg.d)
@@ -203,7 +204,7 @@ class ASR(nn.Module):
         self.head = nn.Linear(cfg.d, cfg.vocab)
 
     def out_lengths(self, lengths: torch.Tensor) -> torch.Tensor:
-        for _ in range(self.cfg.time_stride // 2):
+        for _ in range({4: 2, 2: 1, 1: 0}[self.cfg.time_stride]):
             lengths = torch.div(lengths - 1, 2, rounding_mode="floor") + 1
         return lengths
 
