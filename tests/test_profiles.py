@@ -73,16 +73,18 @@ def test_a_cap_below_the_shortest_codeword_is_refused():
         framing.encode_message([10, 11], 0, max_tokens=3)
 
 
-def test_asr_stride_two_halves_the_frame_time():
+def test_asr_stride_sets_the_frame_time():
     torch = pytest.importorskip("torch")
     from exporter.models import ASR, ASRConfig
 
-    a4, a2 = ASR(ASRConfig(time_stride=4)).eval(), ASR(ASRConfig(time_stride=2)).eval()
+    a4, a2, a1 = (ASR(ASRConfig(time_stride=s)).eval() for s in (4, 2, 1))
     a2.load_state_dict(a4.state_dict())          # same weights: a stride-4 checkpoint warm-starts it
+    a1.load_state_dict(a2.state_dict())
     with torch.no_grad():
         for t in (1, 2, 7, 100, 301):
             x = torch.rand(1, t, AUDIO.n_mels)
             lens = torch.tensor([t])
+            assert a1(x).shape[1] == int(a1.out_lengths(lens)[0]) == t
             assert a2(x).shape[1] == int(a2.out_lengths(lens)[0]) == (t - 1) // 2 + 1
             assert a4(x).shape[1] == int(a4.out_lengths(lens)[0]) == (t - 1) // 4 + 1
     with pytest.raises(ValueError, match="time_stride"):
