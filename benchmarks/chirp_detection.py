@@ -23,6 +23,7 @@ if not __package__ and str(REPO) not in sys.path:  # run as a script (python ben
     sys.path.insert(0, str(REPO))
 
 from benchmarks import streams as S  # noqa: E402
+from edge_runtime import profiles  # noqa: E402
 from edge_runtime.preamble import PreambleScanner  # noqa: E402
 
 TOL_S = 0.025
@@ -50,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--conditions", default=DEFAULT_CONDITIONS,
                     help=f"comma-separated bench_streams conditions (default {DEFAULT_CONDITIONS})")
-    ap.add_argument("--profile", default="normal", choices=["fast", "normal", "robust"])
+    ap.add_argument("--profile", default="normal", choices=list(profiles.PROFILES))
     ap.add_argument("--noise-s", type=float, default=60.0, help="seconds of real noise alone (0: skip)")
     ap.add_argument("--models", default=None)
     a = ap.parse_args(argv)

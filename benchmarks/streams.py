@@ -60,7 +60,7 @@ REPO = Path(__file__).resolve().parents[1]
 if not __package__ and str(REPO) not in sys.path:  # run as a script (python benchmarks/x.py)
     sys.path.insert(0, str(REPO))
 
-from edge_runtime import vocab  # noqa: E402
+from edge_runtime import profiles, vocab  # noqa: E402
 from edge_runtime.audio_io import load_wav  # noqa: E402
 from edge_runtime.config import AUDIO, FRAME  # noqa: E402
 from edge_runtime.transmitter import SEGMENT_GAP_S  # noqa: E402
@@ -722,7 +722,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--conditions", default=None,
                     help="comma-separated subset of: " + ", ".join(CONDITIONS).replace("%", "%%"))
     ap.add_argument("--noise-s", type=float, default=60.0, help="seconds of noise alone (0: skip)")
-    ap.add_argument("--profile", default="normal", choices=("fast", "normal", "robust"),
+    ap.add_argument("--profile", default="normal", choices=list(profiles.PROFILES),
                     help="transmitter speaking-rate profile (default normal)")
     ap.add_argument("--fec", type=int, default=None, choices=(1, 2, 3),
                     help="transmitter FEC level (default: the profile's)")

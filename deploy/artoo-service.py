@@ -117,6 +117,9 @@ def _args(v) -> bool:
     return isinstance(v, list) and all(isinstance(a, str) for a in v)
 
 
+# edge_runtime.profiles.PROFILES, by name (this script imports nothing of
+# edge_runtime before it execs a CLI; tests/test_deploy.py keeps them equal).
+PROFILE_NAMES = ("fast", "normal", "robust")
 # Every key artoo-service reads: (check, what it expects). "" means "not set"
 # for every key (the CLI's default applies), so the checks never see it.
 SCHEMA = {
@@ -136,7 +139,7 @@ SCHEMA = {
     "extra_args": (_args, 'a list of strings such as ["--threads", "2"], or one string '
                           "split like a shell command line (balanced quotes)"),
     "fec": (lambda v: _is_int(v) and v in (1, 2, 3), "1, 2 or 3"),
-    "profile": (lambda v: isinstance(v, str) and v in ("fast", "normal", "robust"),
+    "profile": (lambda v: isinstance(v, str) and v in PROFILE_NAMES,
                 '"fast", "normal" or "robust"'),
     "to": (_robot_id(62), 'a robot id 0..62 (an integer), or "" for broadcast'),
     "reliable": (lambda v: isinstance(v, bool), "true or false"),

@@ -125,6 +125,12 @@ def _wrapper():
     return mod
 
 
+def test_wrapper_knows_every_profile():
+    from edge_runtime import profiles
+
+    assert _wrapper().PROFILE_NAMES == tuple(profiles.PROFILES)
+
+
 @needs_tomllib
 def test_default_config_parses():
     import tomllib
