@@ -279,7 +279,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fraction of the cached messages that are uniformly random payloads (random_payloads)")
     p.add_argument("--time-stride", type=int, choices=(1, 2, 4), default=None,
                    help="mel frames per CTC frame of the adapted ASR (default: the checkpoint's); "
-                        "2 warm-starts from a stride-4 checkpoint")
+                        "the weights fit any stride, so 2 or 1 warm-starts from a stride-4 or 2 checkpoint")
     p.add_argument("--fpt", default=str(AUDIO.frames_per_token),
                    help="comma-separated frames per token the training audio is spoken at "
                         "(speaking-rate profiles), e.g. 3,4,5,6,7,8,9; with more than one, the "

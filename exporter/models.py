@@ -196,6 +196,7 @@ class ASR(nn.Module):
         # one stride warm-starts another weight for weight.
         t1 = 1 if cfg.time_stride == 1 else 2
         t2 = 2 if cfg.time_stride == 4 else 1
+        self._time_halvings = (t1, t2).count(2)
         self.sub = nn.Sequential(nn.Conv2d(1, c, 3, stride=(t1, 2), padding=1), nn.GELU(),
                                  nn.Conv2d(c, c, 3, stride=(t2, 2), padding=1), nn.GELU())
         f = ((cfg.n_mels + 1) // 2 + 1) // 2
@@ -204,7 +205,7 @@ class ASR(nn.Module):
         self.head = nn.Linear(cfg.d, cfg.vocab)
 
     def out_lengths(self, lengths: torch.Tensor) -> torch.Tensor:
-        for _ in range({4: 2, 2: 1, 1: 0}[self.cfg.time_stride]):
+        for _ in range(self._time_halvings):
             lengths = torch.div(lengths - 1, 2, rounding_mode="floor") + 1
         return lengths
 
