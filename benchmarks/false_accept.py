@@ -90,11 +90,11 @@ def rival_ack(rng: np.random.Generator) -> list[int]:
 
 
 def run_garbage(bundle, n: int, seed: int, per_stream: int = 40, log=None,
-                expected: bool = False) -> dict:
+                expected: bool = False, profile: str | None = None) -> dict:
     from exporter import channel as ch
     from edge_runtime import Receiver, Transmitter, expect
 
-    tx = Transmitter(bundle=bundle)
+    tx = Transmitter(bundle=bundle, profile=profile)   # the garbage is spoken at this profile's chip
     rng = np.random.default_rng([seed, 404])
     kinds_all = KINDS + (("rival_ack",) if expected else ())
     res = dict(n=0, valid=0, recovered=0, detections=0, invalid=0, decodes=0, matched=0,
@@ -146,8 +146,8 @@ SHARD = 500   # garbage transmissions per shard (a shard's streams and seed are 
 
 
 def _shard(args: tuple) -> dict:
-    models, n, seed, index, expected = args
-    return run_garbage(S.load_bundle(models), n, seed * 1_000 + index, expected=expected)
+    models, n, seed, index, expected, profile = args
+    return run_garbage(S.load_bundle(models), n, seed * 1_000 + index, expected=expected, profile=profile)
 
 
 def merge(parts: list[dict]) -> dict:
@@ -164,14 +164,14 @@ def merge(parts: list[dict]) -> dict:
 
 
 def run_sharded(models: str | None, n: int, seed: int, jobs: int, expected: bool,
-                partial: Path | None = None, log=None) -> dict:
+                partial: Path | None = None, log=None, profile: str | None = None) -> dict:
     """``n`` garbage transmissions in shards of SHARD on ``jobs`` processes.
     After every shard the merged result so far is written to ``partial`` (if
     given), so a run cut short still reports what it measured."""
     import multiprocessing as mp
 
     sizes = [min(SHARD, n - i) for i in range(0, n, SHARD)]
-    tasks = [(models, m, seed, i, expected) for i, m in enumerate(sizes)]
+    tasks = [(models, m, seed, i, expected, profile) for i, m in enumerate(sizes)]
     done: list[dict] = []
     t0 = time.perf_counter()
     with mp.get_context("spawn").Pool(jobs) as pool:
@@ -238,6 +238,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="random token words decoded without audio (default 200000; 0: skip)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--models", default=None)
+    ap.add_argument("--profile", choices=list(profiles.PROFILES), default=profiles.DEFAULT_PROFILE,
+                    help="the speaking-rate profile the garbage is spoken at (its chip; default %(default)s); "
+                         "the models must decode it")
     ap.add_argument("--expected", action="store_true",
                     help="every receiver also waits for one ACK (matched detection, edge_runtime.expect), "
                          "and a quarter of the garbage is that peer's ACKs of other seqs, 1-3 symbols wrong")
@@ -250,6 +253,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.jobs < 1:
         ap.error("--jobs must be at least 1")
     bundle = S.load_bundle(a.models)
+    if a.profile not in bundle.profiles:
+        ap.error(f"--profile {a.profile}: the models in {bundle.models_dir} decode {', '.join(bundle.profiles)} only")
     log = lambda s: print(s, end="", file=sys.stderr, flush=True)  # noqa: E731
     words = run_words(a.words, a.seed) if a.words > 0 else None
     if words:
@@ -258,9 +263,10 @@ def main(argv: list[str] | None = None) -> int:
     if a.n <= 0:
         g = None
     elif a.jobs > 1:
-        g = run_sharded(a.models, a.n, a.seed, a.jobs, a.expected, Path(a.json) if a.json else None, log=log)
+        g = run_sharded(a.models, a.n, a.seed, a.jobs, a.expected, Path(a.json) if a.json else None, log=log,
+                        profile=a.profile)
     else:
-        g = run_garbage(bundle, a.n, a.seed, log=log, expected=a.expected)
+        g = run_garbage(bundle, a.n, a.seed, log=log, expected=a.expected, profile=a.profile)
     print(file=sys.stderr)
     noise = run_noise(bundle, a.noise_min, a.seed) if a.noise_min > 0 else None
     # one slot grid per chip length the bundle's profiles speak (as the Receiver reads them)
@@ -271,7 +277,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"real noise alone: {noise['minutes']:g} min, detections {noise['detections']}, "
               f"invalid {noise['invalid']}, valid {noise['valid']}")
     if a.json:
-        Path(a.json).write_text(json.dumps(dict(words=words, garbage=g, noise=noise, bound=bound), indent=1))
+        Path(a.json).write_text(json.dumps(dict(profile=a.profile, words=words, garbage=g, noise=noise, bound=bound), indent=1))
     return 0
 
 
