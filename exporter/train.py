@@ -50,6 +50,7 @@ from edge_runtime.config import AUDIO, FRAME
 from edge_runtime.synth import synthesize
 
 from . import channel as ch
+from . import mel_room
 from .corpus import build_corpus
 from .data import PSBatches, framed, make_ps_batch, mel_augment, pad_stack, receive_window  # noqa: F401 (framed, make_ps_batch: re-exported)
 from .features import TorchFrontEnd
@@ -94,19 +95,20 @@ def greedy(asr: torch.nn.Module, mels: list[np.ndarray]) -> list[list[int]]:
 
 
 @torch.no_grad()
-def tts_mels(tts: TTS, seqs: list[list[int]]) -> list[np.ndarray]:
+def tts_mels(tts: TTS, seqs: list[list[int]], length_scale: float | None = None) -> list[np.ndarray]:
     out = []
     for s in seqs:
-        mel, _, _ = tts(torch.tensor([s]))
+        mel, _, _ = tts(torch.tensor([s]), length_scale=length_scale)
         out.append(mel[0].numpy())
     return out
 
 
 @torch.no_grad()
 def validate(tts: TTS | None, asr: ASR, seqs: list[list[int]], fe: TorchFrontEnd, seed: int = 7,
-             rooms: list[np.ndarray] | None = None) -> dict[str, float]:
+             rooms: list[np.ndarray] | None = None, fpts: Sequence[int] = ()) -> dict[str, float]:
     """Quick CERs on the val split (framed sequences, corpus-level); with
-    ``rooms``, also the TTS's audio through sample_room_channel over them."""
+    ``rooms``, also the TTS's audio through sample_room_channel over them,
+    and so again at each chip of ``fpts`` other than FPT (``tts_wav_room_fptN``)."""
     asr.eval()
     res: dict[str, float] = {}
     rng = np.random.default_rng(seed)
@@ -124,6 +126,12 @@ def validate(tts: TTS | None, asr: ASR, seqs: list[list[int]], fe: TorchFrontEnd
         if rooms:
             rrng = np.random.default_rng(seed + 1)
             res["tts_wav_room"] = corpus_cer(seqs, greedy(asr, [receive_window(w, ch.sample_room_channel(rrng, rooms), rrng) for w in wavs]))
+            for f in sorted(set(fpts) - {FPT}):
+                frng = np.random.default_rng(seed + 1)    # the same rooms as the FPT row
+                fwavs = [ch.peak_normalize(fe.griffin_lim(torch.from_numpy(m)[None])[0].numpy())
+                         for m in tts_mels(tts, seqs, length_scale=f / FPT)]
+                res[f"tts_wav_room_fpt{f}"] = corpus_cer(
+                    seqs, greedy(asr, [receive_window(w, ch.sample_room_channel(frng, rooms), frng) for w in fwavs]))
         tts.train()
     asr.train()
     return res
@@ -163,8 +171,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rooms", type=int, default=300, help="image-source responses drawn once for --p-room")
     p.add_argument("--random-frac", type=float, default=0.0,
                    help="uniformly random payloads added to the training messages, as a fraction of them")
+    p.add_argument("--fpt", type=_fpt_list, default=(FPT,),
+                   help=f"teacher frames per token the TTS speaks, one drawn per step from this comma list "
+                        f"(repeat a value to weight it; default {FPT}, the normal chip; 3 is the fast profile's); "
+                        "other chips add a 'tts_wav_room_fptN' validation row")
+    p.add_argument("--p-mel-room", type=float, default=0.0,
+                   help="fraction of the TTS's mel-path items sent through a differentiable diffuse room "
+                        "(exporter/mel_room.py: RT60 0.2-1.5 s, DRR -5..+10 dB), so the TTS's gradient sees echo; "
+                        "room items of the waveform path are then detached from the TTS")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
+
+
+def _fpt_list(text: str) -> tuple[int, ...]:
+    try:
+        vals = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--fpt wants comma-separated integers, not {text!r}")
+    if not vals or min(vals) < 1 or max(vals) > FPT:
+        raise argparse.ArgumentTypeError(f"--fpt values must be 1..{FPT}")
+    return vals
 
 
 def save(path: Path, state: dict) -> None:
@@ -210,8 +236,8 @@ def check_args(args: argparse.Namespace) -> int | None:
     if args.init is not None and not args.init.is_file():
         print(f"artoo-train: --init {args.init}: no such checkpoint", file=sys.stderr)
         return 2
-    if not 0.0 <= args.p_room <= 1.0 or args.random_frac < 0:
-        print("artoo-train: --p-room must be in [0, 1] and --random-frac >= 0", file=sys.stderr)
+    if not (0.0 <= args.p_room <= 1.0 and 0.0 <= args.p_mel_room <= 1.0) or args.random_frac < 0:
+        print("artoo-train: --p-room and --p-mel-room must be in [0, 1], --random-frac >= 0", file=sys.stderr)
         return 2
     if args.device == "cuda" and not torch.cuda.is_available():
         print("artoo-train: --device cuda but CUDA is not available", file=sys.stderr)
@@ -291,7 +317,10 @@ def wav_losses(args: argparse.Namespace, m: Models, mel: torch.Tensor, mel_a: to
         p = (ch.sample_room_channel(rng, rooms) if args.p_room > 0 and rng.random() < args.p_room
              else ch.sample_channel(rng, (-8.0, 30.0)))
         rx_mels.append(receive_window(wav, p, rng))
-        ste_ok.append(abs(p.drift) < 1e-9)
+        # Drifted frames no longer line up with the TTS's; with --p-mel-room
+        # the room items are detached too (their identity gradient is wrong,
+        # and the mel room gives the TTS a right one).
+        ste_ok.append(abs(p.drift) < 1e-9 and not (args.p_mel_room > 0 and (p.rir is not None or p.rt60 is not None)))
     rx_t, rx_len = pad_stack(rx_mels)
     rx_t = rx_t.to(dev)
     t_common = min(rx_t.shape[1], sub.shape[1])
@@ -323,20 +352,30 @@ def tts_losses(args: argparse.Namespace, m: Models, b: dict, tokens: torch.Tenso
     tokens, tok_len = tokens[:nt], tok_len[:nt]
     ps_target = b["ps_target"][:nt]
     tokens = tokens[:, : int(tok_len.max())]
-    dur = (tokens != vocab.PAD).long() * FPT
+    # Teacher durations at this step's chip (--fpt); the duration predictor
+    # always learns the unscaled FPT, which length_scale then scales.
+    fpt = int(args.fpt[int(rng.integers(len(args.fpt)))])
+    tok_mask_l = (tokens != vocab.PAD).long()
+    dur = tok_mask_l * fpt
     mel, fpad, log_dur = m.tts_m(tokens, durations=dur)
-    mel_len = tok_len * FPT
-    tgt_logdur = torch.log1p(dur.float())
+    mel_len = tok_len * fpt
+    tgt_logdur = torch.log1p((tok_mask_l * FPT).float())
     tok_mask = (tokens != vocab.PAD).float()
     losses["dur"] = 0.1 * (((log_dur - tgt_logdur) ** 2) * tok_mask).sum() / tok_mask.sum()
     w_mel = 1.0 if phase == 0 else max(1.0 - alpha, 0.1) if phase == 1 else 0.0
-    if w_mel > 0:
+    if w_mel > 0 and fpt == FPT:    # the PS target is spoken at FPT
         losses["mel"] = w_mel * masked_l1(mel, ps_target.to(dev), mel_len)
     if phase >= 1:
         # Gradient into the TTS scaled by alpha, full gradient into the ASR.
         mel_a = alpha * mel + (1.0 - alpha) * mel.detach()
         snr_lo = 30.0 - 35.0 * (alpha if phase == 1 else 1.0)
-        m_aug = mel_augment(mel_a.cpu() if dev.type != "cpu" else mel_a, mel_len.cpu(), snr_lo if rng.random() < 0.8 else None, gen, strong=True).to(dev)
+        m_in = mel_a.cpu() if dev.type != "cpu" else mel_a
+        if args.p_mel_room > 0:
+            # The differentiable room: the TTS's gradient passes through the echo.
+            echo = (torch.rand(nt, generator=gen) < args.p_mel_room).view(-1, 1, 1)
+            rt60, drr = mel_room.sample_rooms(nt, gen)
+            m_in = torch.where(echo, mel_room.reverberate(m_in, rt60, drr), m_in)
+        m_aug = mel_augment(m_in, mel_len.cpu(), snr_lo if rng.random() < 0.8 else None, gen, strong=True).to(dev)
         losses["ctc_tts_mel"] = ctc(m.asr_m, m_aug, mel_len, tokens, tok_len)
         losses.update(wav_losses(args, m, mel, mel_a, mel_len, tokens, tok_len, phase, fe, rng, gen, dev, rooms))
     return losses
@@ -379,9 +418,9 @@ def record_step(args: argparse.Namespace, m: Models, out: Path, metrics_f, rec: 
     """Main process, after a step: validate when due (best.pt if the score
     improved), append the metrics line, write last.pt when due; the best score."""
     if step % args.val_every == 0 or step == args.steps:
-        val = validate(None if args.ps_only else m.tts, m.asr, val_seqs, fe, rooms=list(val_rooms))
+        val = validate(None if args.ps_only else m.tts, m.asr, val_seqs, fe, rooms=list(val_rooms), fpts=args.fpt)
         rec["val"] = {k: round(v, 4) for k, v in val.items()}
-        rows = [val[k] for k in ("tts_wav_clean", "tts_wav_5dB", "tts_wav_0dB", "tts_wav_room") if k in val]
+        rows = [v for k, v in val.items() if k in ("tts_wav_clean", "tts_wav_5dB", "tts_wav_0dB") or k.startswith("tts_wav_room")]
         score = val["ps_wav_5dB"] if args.ps_only else sum(rows) / len(rows)
         # Only phase-2 checkpoints compete for best (earlier ones lean on the PS anchor).
         if (phase == 2 or args.ps_only) and score < best:

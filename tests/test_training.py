@@ -9,7 +9,7 @@ torch = pytest.importorskip("torch")
 
 from edge_runtime import griffinlim, mel, synth, vocab  # noqa: E402
 from exporter.features import TorchFrontEnd  # noqa: E402
-from exporter.models import ASR, TTS, count_params, length_regulate  # noqa: E402
+from exporter.models import ASR, TTS, TTSConfig, count_params, length_regulate  # noqa: E402
 
 SHIPPED_CKPT = str(Path(__file__).resolve().parents[1] / "models" / "artoo.pt")
 
@@ -468,3 +468,49 @@ def test_warm_started_room_cotraining_smoke(tmp_path):
     # Warm: the shipped receiver reads the shipped transmitter from the first step.
     assert rows[-1]["val"]["tts_wav_clean"] < 0.2
     assert main(["--init", str(tmp_path / "missing.pt"), "--out", str(tmp_path)]) == 2
+
+
+def test_mel_room_tail_energy_level_and_gradient():
+    """The differentiable room: the tail carries 10^(-DRR/10) of the direct
+    energy, the level is kept, echo reaches later frames only, and the
+    gradient reaches the input frames that caused the echo."""
+    from exporter import mel_room
+
+    k = mel_room.tail_kernels(torch.tensor([0.6, 1.2]), torch.tensor([0.0, 6.0]), 40, 150)
+    assert k.shape == (2, 40, 150)
+    assert torch.allclose(k[:, :, 1:].sum(-1) / k[:, :, 0], torch.tensor([[1.0], [10 ** -0.6]]).expand(2, 40), rtol=1e-4)
+    assert torch.allclose(k.sum(-1), torch.ones(2, 40), rtol=1e-4)             # level kept
+    # The same tail energy in every band, spent sooner in the high ones.
+    assert k[0, -1, 1:10].sum() > k[0, 0, 1:10].sum() and k[0, -1, 30:].sum() < k[0, 0, 30:].sum()
+    # One loud frame in silence: echo after it, nothing before it.
+    x = torch.zeros(1, 60, 40)
+    x[0, 10] = 5.0
+    x.requires_grad_(True)
+    y = mel_room.reverberate(x, torch.tensor([0.8]), torch.tensor([0.0]))
+    assert y.shape == x.shape
+    yd = y.detach()
+    assert float(yd[0, :10].abs().max()) < 1e-4 and float(yd[0, 11:20].min()) > 0.01
+    assert float(yd[0, 10].mean()) < 5.0                                        # half its energy went to the tail
+    y[0, 20].sum().backward()
+    # (the FFT convolution leaves ~1e-9 of round-off on the frames after)
+    assert float(x.grad[0, 10].abs().sum()) > 1e-3 and float(x.grad[0, 21:].abs().max()) < 1e-6
+
+
+def test_fast_chip_cotraining_with_the_mel_room_smoke(tmp_path):
+    """--fpt 3 teaches the TTS the fast chip (the duration predictor still
+    learns FPT), --p-mel-room sends its mels through the differentiable room,
+    and the fast room validation row appears."""
+    from exporter.train import main
+
+    shipped = Path(__file__).resolve().parents[1] / "models" / "multirate" / "artoo.pt"
+    rc = main(["--init", str(shipped), "--steps", "2", "--batch-size", "4", "--out", str(tmp_path), "--val-every", "2",
+               "--val-size", "2", "--quiet", "--workers", "0", "--phase0", "0", "--phase1", "0", "--warmup", "1",
+               "--calibrate-steps", "0", "--p-room", "0.5", "--rooms", "2", "--fpt", "3", "--p-mel-room", "1.0"])
+    assert rc == 0
+    rows = metrics(tmp_path)
+    assert "tts_wav_room_fpt3" in rows[-1]["val"] and "ctc_tts_mel" in rows[-1] and "mel" not in rows[-1]
+    # The predictor is still asked for FPT frames (which it predicts: ~0.003);
+    # asked for the 3 teacher frames it would pay 0.1 * ln(7/4)^2 = 0.031.
+    assert all(r["dur"] < 0.015 for r in rows)
+    with pytest.raises(SystemExit):
+        main(["--fpt", "0,6", "--out", str(tmp_path)])
