@@ -354,7 +354,7 @@ def tts_losses(args: argparse.Namespace, m: Models, b: dict, tokens: torch.Tenso
     tokens = tokens[:, : int(tok_len.max())]
     # Teacher durations at this step's chip (--fpt); the duration predictor
     # always learns the unscaled FPT, which length_scale then scales.
-    fpt = int(args.fpt[int(rng.integers(len(args.fpt)))])
+    fpt = int(args.fpt[int(rng.integers(len(args.fpt)))] if len(args.fpt) > 1 else args.fpt[0])   # one chip: no draw, as before
     tok_mask_l = (tokens != vocab.PAD).long()
     dur = tok_mask_l * fpt
     mel, fpad, log_dur = m.tts_m(tokens, durations=dur)
