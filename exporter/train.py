@@ -360,7 +360,7 @@ def tts_losses(args: argparse.Namespace, m: Models, b: dict, tokens: torch.Tenso
     mel, fpad, log_dur = m.tts_m(tokens, durations=dur)
     mel_len = tok_len * fpt
     tgt_logdur = torch.log1p((tok_mask_l * FPT).float())
-    tok_mask = (tokens != vocab.PAD).float()
+    tok_mask = tok_mask_l.float()
     losses["dur"] = 0.1 * (((log_dur - tgt_logdur) ** 2) * tok_mask).sum() / tok_mask.sum()
     w_mel = 1.0 if phase == 0 else max(1.0 - alpha, 0.1) if phase == 1 else 0.0
     if w_mel > 0 and fpt == FPT:    # the PS target is spoken at FPT
