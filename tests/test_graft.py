@@ -1,0 +1,41 @@
+"""exporter.graft: one checkpoint's TTS with another's receiver, loadable by
+the evaluation and the fine-tune like any checkpoint."""
+from __future__ import annotations
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from exporter import graft as graft_mod  # noqa: E402
+from exporter.bundles import TorchBundle  # noqa: E402
+from exporter.models import ASR, TTS, ASRConfig  # noqa: E402
+
+
+def _ckpt(seed: int, stride: int) -> dict:
+    torch.manual_seed(seed)
+    cfg = ASRConfig(time_stride=stride)
+    return {"tts": TTS().state_dict(), "asr": ASR(cfg).state_dict(), "asr_cfg": cfg.__dict__.copy(),
+            "step": seed, "duration_calibration": {"seed": seed},
+            "finetune": {"step": 7, "opt": {"state": "x"}}}
+
+
+def test_graft_takes_each_half_from_its_own_checkpoint(tmp_path):
+    a, b = _ckpt(1, 4), _ckpt(2, 2)
+    tts_path, asr_path, out = tmp_path / "a.pt", tmp_path / "b.pt", tmp_path / "out" / "g.pt"
+    torch.save(a, tts_path)
+    torch.save(b, asr_path)
+    assert graft_mod.main(["--tts", str(tts_path), "--asr", str(asr_path), "--out", str(out)]) == 0
+    g = torch.load(out, weights_only=False)
+    assert all(torch.equal(g["tts"][k], a["tts"][k]) for k in a["tts"])
+    assert all(torch.equal(g["asr"][k], b["asr"][k]) for k in b["asr"])
+    assert g["asr_cfg"]["time_stride"] == 2 and g["step"] == 1 and g["duration_calibration"] == {"seed": 1}
+    assert "finetune" not in g and str(tts_path) in g["graft"]      # the TTS run's fine-tune state is not the receiver's
+    TorchBundle.from_checkpoint(out)                                # loads: the receiver's config matches its weights
+
+
+def test_graft_refuses_a_checkpoint_without_the_half_it_needs(tmp_path, capsys):
+    with pytest.raises(ValueError, match="--asr checkpoint holds no asr"):
+        graft_mod.graft(_ckpt(1, 4), {"tts": {}})
+    assert graft_mod.main(["--tts", str(tmp_path / "none.pt"), "--asr", str(tmp_path / "none.pt"),
+                           "--out", str(tmp_path / "g.pt")]) == 2
+    assert capsys.readouterr().err.startswith("graft: no such checkpoint")
