@@ -61,8 +61,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n", type=int, default=60, help="short messages (default 60)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--models", default=str(MULTIRATE),
-                    help="models directory (default models/multirate: the shipped TTS, and a receiver "
-                         "that decodes every profile; a profile the models do not decode is skipped)")
+                    help="models directory (default models/multirate: the bundle that decodes every "
+                         "profile; a profile the models do not decode is skipped)")
     ap.add_argument("--json", metavar="FILE")
     a = ap.parse_args(argv)
     from edge_runtime import Transmitter

@@ -1,9 +1,11 @@
-"""The shipped bundles: one transmitter, several receivers.
+"""The shipped bundles.
 
-``models/`` (the default receiver, fine-tuned for loud places and rooms,
-docs/busy_finetune.md) and ``models/multirate`` (20 ms CTC frames) share the
-co-trained TTS, so robots on either bundle speak the same audio and a robot
-may change its receiver alone."""
+``models/`` (the default: the original co-trained TTS and the stride-4
+receiver fine-tuned for loud places and rooms, docs/voiced_finetune.md) and
+``models/multirate`` (the TTS re-co-trained for fast chips in rooms, and a
+receiver with 20 ms CTC frames fine-tuned on it, docs/profiles.md) speak
+different audio. A fleet should run one of them, but each receiver still
+reads the other's transmitter, so robots updated one at a time keep talking."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -21,6 +23,7 @@ REPO = Path(__file__).resolve().parents[1]
 DEFAULT, MULTIRATE = REPO / "models", REPO / "models" / "multirate"
 pytestmark = pytest.mark.skipif(not (DEFAULT / "artoo.json").exists() or not (MULTIRATE / "artoo.json").exists(),
                                 reason="models/ not exported")
+TEXTS = ["<STOP>", "<GO> 3", "<STOP>", "dock 7b"]
 
 
 @pytest.fixture(scope="module")
@@ -28,20 +31,23 @@ def bundles() -> tuple[ModelBundle, ModelBundle]:
     return ModelBundle.load(str(DEFAULT)), ModelBundle.load(str(MULTIRATE))
 
 
-def test_same_transmitter_other_receiver(bundles):
+def test_two_transmitters_two_receivers(bundles):
     default, multirate = bundles
-    assert default.profiles == ("normal", "robust")
+    assert default.profiles == ("normal", "robust") and multirate.profiles == ("fast", "normal", "robust")
     tokens = [2, *np.random.default_rng(4).integers(6, 128, size=30).tolist(), 3]
-    assert np.array_equal(default.tts_mel(tokens), multirate.tts_mel(tokens))     # bit-identical audio
-    mel = np.random.default_rng(5).standard_normal((1, 120, 40)).astype(np.float32)
-    a, b = default.asr_logits(mel), multirate.asr_logits(mel)
-    assert a.shape != b.shape or not np.array_equal(a, b)                           # another receiver
+    a, b = default.tts_mel(tokens), multirate.tts_mel(tokens)
+    assert a.shape != b.shape or not np.allclose(a, b, atol=1e-3)                  # another transmitter
 
 
-def test_default_receiver_reads_repeated_commands_with_their_sender(bundles, tmp_path):
-    default, _ = bundles
-    tx = Transmitter(bundle=default, sender=5, seq_store=SeqStore(tmp_path / "seq.json"))
-    texts = ["<STOP>", "<GO> 3", "<STOP>", "dock 7b"]
-    wav = np.concatenate([np.concatenate([tx.synthesize(t), silence(0.5)]) for t in texts])
-    got = [(m.text, m.sender) for m in feed_all(Receiver(bundle=default), wav) if m.valid]
-    assert got == [(t, 5) for t in texts]
+def _repeated_commands(tx_bundle: ModelBundle, rx_bundle: ModelBundle, tmp_path: Path) -> list[tuple[str, int]]:
+    tx = Transmitter(bundle=tx_bundle, sender=5, seq_store=SeqStore(tmp_path / "seq.json"))
+    wav = np.concatenate([np.concatenate([tx.synthesize(t), silence(0.5)]) for t in TEXTS])
+    return [(m.text, m.sender) for m in feed_all(Receiver(bundle=rx_bundle), wav) if m.valid]
+
+
+@pytest.mark.parametrize("tx_rx", ["default->default", "multirate->multirate", "default->multirate",
+                                   "multirate->default"])
+def test_repeated_commands_with_their_sender_across_bundles(bundles, tmp_path, tx_rx):
+    by_name = dict(zip(("default", "multirate"), bundles))
+    tx_name, rx_name = tx_rx.split("->")
+    assert _repeated_commands(by_name[tx_name], by_name[rx_name], tmp_path) == [(t, 5) for t in TEXTS]
