@@ -23,8 +23,9 @@ import torch
 
 log = logging.getLogger("artoo.graft")
 
-# Training state that describes one run's optimiser, not the weights.
-_RUN_STATE = ("opt", "sched", "finetune", "finetune_opt", "finetune_sched", "ema")
+# What describes the TTS checkpoint's own run, not its weights: artoo-train's
+# resume state (exporter/train.py) and a receiver fine-tune's (finetune_asr).
+_RUN_STATE = ("opt_tts", "opt_asr", "sch_tts", "sch_asr", "torch_rng", "best", "finetune")
 
 
 def graft(tts_ckpt: dict, asr_ckpt: dict, note: str = "") -> dict:

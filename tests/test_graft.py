@@ -16,7 +16,7 @@ def _ckpt(seed: int, stride: int) -> dict:
     cfg = ASRConfig(time_stride=stride)
     return {"tts": TTS().state_dict(), "asr": ASR(cfg).state_dict(), "asr_cfg": cfg.__dict__.copy(),
             "step": seed, "duration_calibration": {"seed": seed},
-            "finetune": {"step": 7, "opt": {"state": "x"}}}
+            "finetune": {"step": 7, "opt": {"state": "x"}}, "opt_tts": {"state": "y"}, "best": 0.5}
 
 
 def test_graft_takes_each_half_from_its_own_checkpoint(tmp_path):
@@ -29,7 +29,8 @@ def test_graft_takes_each_half_from_its_own_checkpoint(tmp_path):
     assert all(torch.equal(g["tts"][k], a["tts"][k]) for k in a["tts"])
     assert all(torch.equal(g["asr"][k], b["asr"][k]) for k in b["asr"])
     assert g["asr_cfg"]["time_stride"] == 2 and g["step"] == 1 and g["duration_calibration"] == {"seed": 1}
-    assert "finetune" not in g and str(tts_path) in g["graft"]      # the TTS run's fine-tune state is not the receiver's
+    assert not {"finetune", "opt_tts", "best"} & set(g)              # the TTS run's own state is not the graft's
+    assert str(tts_path) in g["graft"]
     TorchBundle.from_checkpoint(out)                                # loads: the receiver's config matches its weights
 
 
