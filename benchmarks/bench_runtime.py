@@ -20,7 +20,10 @@ onnxruntime are imported, and the ONNX sessions get 1 intra-op thread. Figures:
 * peak RSS of that artoo-rx process (ru_maxrss, taken by a small launcher
   process, see run_measured); target <= 150 MB.
 
-Figures are printed, not asserted (PASS / MISS against the target).
+Figures are printed, not asserted (PASS / MISS against the target). On a
+shared machine the absolute figures move by up to 2x between runs at the
+same load (docs/profiles.md, 2026-12-25); to compare two bundles, take the
+ratio in one interleaved run: ``benchmarks/bench_time_stride.py --a BASE --b DIR``.
 """
 from __future__ import annotations
 
