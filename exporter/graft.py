@@ -21,11 +21,9 @@ from pathlib import Path
 
 import torch
 
-log = logging.getLogger("artoo.graft")
+from .export import ExportError, load_checkpoint, strip_checkpoint
 
-# What describes the TTS checkpoint's own run, not its weights: artoo-train's
-# resume state (exporter/train.py) and a receiver fine-tune's (finetune_asr).
-_RUN_STATE = ("opt_tts", "opt_asr", "sch_tts", "sch_asr", "torch_rng", "best", "finetune")
+log = logging.getLogger("artoo.graft")
 
 
 def graft(tts_ckpt: dict, asr_ckpt: dict, note: str = "") -> dict:
@@ -33,7 +31,10 @@ def graft(tts_ckpt: dict, asr_ckpt: dict, note: str = "") -> dict:
     for name, st, key in (("--tts", tts_ckpt, "tts"), ("--asr", asr_ckpt, "asr")):
         if st.get(key) is None:
             raise ValueError(f"{name} checkpoint holds no {key} weights")
-    out = {k: v for k, v in tts_ckpt.items() if k not in _RUN_STATE}
+    # What the export keeps (weights, configs, durations, provenance), less the
+    # TTS checkpoint's receiver fine-tune, which describes its old receiver.
+    out = strip_checkpoint(tts_ckpt)
+    out.pop("finetune", None)
     out["asr"] = asr_ckpt["asr"]
     if "asr_cfg" in asr_ckpt:
         out["asr_cfg"] = asr_ckpt["asr_cfg"]
@@ -55,11 +56,9 @@ def main(argv: list[str] | None = None) -> int:
         if not path.is_file():
             print(f"graft: no such checkpoint: {path}", file=sys.stderr)
             return 2
-    tts_ckpt = torch.load(args.tts, map_location="cpu", weights_only=False)
-    asr_ckpt = torch.load(args.asr, map_location="cpu", weights_only=False)
     try:
-        out = graft(tts_ckpt, asr_ckpt, note=f"TTS: {args.tts}; ASR: {args.asr}")
-    except ValueError as e:
+        out = graft(load_checkpoint(args.tts), load_checkpoint(args.asr), note=f"TTS: {args.tts}; ASR: {args.asr}")
+    except (ExportError, ValueError) as e:
         print(f"graft: {e}", file=sys.stderr)
         return 2
     args.out.parent.mkdir(parents=True, exist_ok=True)
