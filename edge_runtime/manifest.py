@@ -51,9 +51,10 @@ def decodable_profiles(manifest: dict[str, Any]) -> tuple[str, ...]:
     return tuple(n for n, p in PROFILES.items() if n in names or p.frames_per_token in chips)
 
 
-def asr_out_frames(time_stride: int) -> str:
+def asr_out_frames(time_stride: int, ctc_upsample: int = 1) -> str:
     """T_out of the ASR graph as a formula of its input frames T."""
-    return f"(T - 1) // {int(time_stride)} + 1"
+    frames = f"(T - 1) // {int(time_stride)} + 1"
+    return frames if int(ctc_upsample) == 1 else f"{int(ctc_upsample)} * ({frames})"
 
 GRAPH_KEYS: dict[str, tuple[str, ...]] = {
     "audio": ("sample_rate", "n_fft", "hop", "n_mels", "f_min", "f_max", "target_rms", "chip_samples"),

@@ -712,7 +712,9 @@ def export(checkpoint: Path, out: Path, quantize_mode: str = "int8", method: str
         manifest["tokens"] = {"file": TOKENS_FILE, "sha256": sha256_file(out / TOKENS_FILE)}
         manifest["verification"] = {"fp32_vs_torch": ver, "tolerance": TOLERANCE}
         entries = {role: graph_entry(variant, role, method) for role in ("tts", "asr")}
-        entries["asr"]["out_frames"] = manifest_format.asr_out_frames(manifest["models"]["asr"]["time_stride"])
+        asr_model = manifest["models"]["asr"]
+        entries["asr"]["out_frames"] = manifest_format.asr_out_frames(asr_model["time_stride"],
+                                                                      asr_model.get("ctc_upsample", 1))
         meta = {**manifest, "graphs": {variant: entries}}
         graphs: dict[str, dict[str, dict]] = _previous_variants(out, ckpt_sha, variant)
         graphs[variant] = {}

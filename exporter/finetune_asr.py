@@ -48,9 +48,9 @@ from edge_runtime.griffinlim import vocode
 from . import channel as ch
 from .corpus import build_corpus, random_payload
 from .metrics import corpus_cer
-from .models import ASR, TTS, ASRConfig, TTSConfig
+from .models import ASR, TTS, ASRConfig, TTSConfig, upsample_head
 from .data import framed, pad_stack, receive_window
-from .losses import ctc
+from .losses import ctc, ctc_of_logits, frame_kl
 
 log = logging.getLogger("artoo.finetune")
 
@@ -280,6 +280,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time-stride", type=int, choices=(1, 2, 4), default=None,
                    help="mel frames per CTC frame of the adapted ASR (default: the checkpoint's); "
                         "the weights fit any stride, so 2 or 1 warm-starts from a stride-4 or 2 checkpoint")
+    p.add_argument("--ctc-upsample", type=int, choices=(1, 2), default=None,
+                   help="CTC frames per encoder frame of the adapted ASR (default: the checkpoint's): "
+                        "2 with --time-stride 4 gives 20 ms CTC frames for about a stride-4 "
+                        "receiver's cost; a one-frame head is tiled to start (models.upsample_head)")
     p.add_argument("--fpt", default=str(AUDIO.frames_per_token),
                    help="comma-separated frames per token the training audio is spoken at "
                         "(speaking-rate profiles), e.g. 3,4,5,6,7,8,9; with more than one, the "
@@ -291,6 +295,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also keep an exponential moving average of the ASR weights (e.g. 0.999, "
                         "about the last 1000 steps) and validate and ship that average instead of the "
                         "last step's weights; 0 (default) = off")
+    p.add_argument("--teacher", type=Path, default=None, metavar="CKPT",
+                   help="distil from this checkpoint's receiver (frozen), which must have the same "
+                        "CTC frame rate as the adapted one (e.g. a stride-2 teacher for --time-stride 4 "
+                        "--ctc-upsample 2): the loss adds --distill x the per-frame KL to its posteriors")
+    p.add_argument("--distill", type=float, default=1.0, help="weight of the teacher's KL term (with --teacher)")
     p.add_argument("--val-size", type=int, default=64)
     p.add_argument("--val-every", type=int, default=250)
     p.add_argument("--ckpt-every", type=int, default=100)
@@ -323,6 +332,8 @@ class FineTune:
     best: float = float("inf")
     ema: ASR | None = None     # with --ema: the averaged weights that are validated and shipped
     ema_decay: float = 0.0
+    teacher: ASR | None = None  # with --teacher: the frozen receiver distilled from
+    distill: float = 0.0
 
     @property
     def shipped(self) -> ASR:
@@ -378,7 +389,8 @@ def parse_fpts(a: argparse.Namespace) -> list[int] | None:
 def load_models(a: argparse.Namespace) -> tuple[dict, TTS, ASR, dict | None]:
     """(base checkpoint, its frozen TTS, the ASR to adapt, OUT/last.pt when resuming).
     The ASR starts from the base weights in the run's own shape: a resumed
-    run's stored asr_cfg wins over --time-stride, which wins over the base's."""
+    run's stored asr_cfg wins over --time-stride / --ctc-upsample, which win
+    over the base's."""
     base = torch.load(a.checkpoint, map_location="cpu", weights_only=False)
     tts = TTS(TTSConfig(**base["tts_cfg"]))
     tts.load_state_dict(base["tts"])
@@ -386,13 +398,32 @@ def load_models(a: argparse.Namespace) -> tuple[dict, TTS, ASR, dict | None]:
     asr_cfg = dict(base["asr_cfg"])
     if a.time_stride is not None:
         asr_cfg["time_stride"] = a.time_stride
+    if getattr(a, "ctc_upsample", None) is not None:
+        asr_cfg["ctc_upsample"] = a.ctc_upsample
     resume_st = None
     if a.resume and (a.out / "last.pt").is_file():   # the run's own receiver shape wins
         resume_st = torch.load(a.out / "last.pt", map_location="cpu", weights_only=False)
         asr_cfg = dict(resume_st.get("asr_cfg", asr_cfg))
     asr = ASR(ASRConfig(**asr_cfg))
-    asr.load_state_dict(base["asr"])   # the stride changes no weight shape
+    # the stride changes no weight shape; the upsampling widens only the head
+    asr.load_state_dict(upsample_head(base["asr"], asr.cfg.ctc_upsample, asr.cfg.vocab))
     return base, tts, asr, resume_st
+
+
+def load_teacher(path: Path, student: ASR) -> ASR:
+    """The frozen receiver of checkpoint ``path``. A teacher whose CTC frames
+    are not the student's is refused with a ValueError."""
+    st = torch.load(path, map_location="cpu", weights_only=False)
+    teacher = ASR(ASRConfig(**st["asr_cfg"]))
+    teacher.load_state_dict(st["asr"])
+    rate = lambda c: c.time_stride / c.ctc_upsample   # mel frames per CTC frame
+    if rate(teacher.cfg) != rate(student.cfg):
+        raise ValueError(f"--teacher reads {rate(teacher.cfg):g} mel frames per CTC frame, "
+                         f"the adapted receiver {rate(student.cfg):g}")
+    teacher.eval()
+    for w in teacher.parameters():
+        w.requires_grad_(False)
+    return teacher
 
 
 def build_optimiser(a: argparse.Namespace, asr: ASR) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR]:
@@ -533,9 +564,18 @@ def record_step(a: argparse.Namespace, run: FineTune, vset: dict, metrics: TextI
 
 # ----------------------------------------------------------------------------- main loop
 def train_step(run: FineTune, batch: tuple) -> float:
-    """One AdamW step of CTC on a batch (gradient norm clipped to 1); the loss."""
+    """One AdamW step of CTC (plus the teacher's KL with --teacher) on a batch
+    (gradient norm clipped to 1); the loss."""
     mel, mel_len, tok, tok_len = batch
-    loss = ctc(run.asr, mel, mel_len, tok, tok_len)
+    if run.teacher is None:
+        loss = ctc(run.asr, mel, mel_len, tok, tok_len)
+    else:
+        with torch.no_grad():
+            t_logits = run.teacher(mel, mel_len)
+        logits = run.asr(mel, mel_len)
+        out_len = run.asr.out_lengths(mel_len)
+        loss = (ctc_of_logits(logits, out_len, tok, tok_len)
+                + run.distill * frame_kl(t_logits, logits, torch.minimum(out_len, run.teacher.out_lengths(mel_len))))
     run.opt.zero_grad(set_to_none=True)
     loss.backward()
     torch.nn.utils.clip_grad_norm_(run.asr.parameters(), 1.0)
@@ -580,6 +620,12 @@ def main(argv: list[str] | None = None) -> int:
     if a.ema:
         run.ema, run.ema_decay = copy.deepcopy(asr), a.ema
         run.ema.eval()
+    if a.teacher is not None:
+        try:
+            run.teacher, run.distill = load_teacher(a.teacher, asr), a.distill
+        except (OSError, ValueError, KeyError) as e:
+            print(f"artoo-finetune-asr: --teacher {a.teacher}: {e}", file=sys.stderr)
+            return 2
     if resume_st is not None:
         resume(a, run, resume_st)
 

@@ -47,6 +47,11 @@ class ASRConfig:
     # needs at least one CTC frame, a doubled token two plus a blank, so the
     # shortest chip a receiver can read is set here (edge_runtime.profiles).
     time_stride: int = 4
+    # CTC frames per encoder frame: the head emits this many frames per
+    # conformer frame, so a stride-4 encoder (40 ms) gives 20 ms CTC frames
+    # at 2 for the cost of a wider head, where a stride-2 encoder would pay
+    # for twice the conformer frames. 1: the head of every receiver before it.
+    ctc_upsample: int = 1
 
 
 def length_regulate(h: torch.Tensor, durations: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -192,6 +197,8 @@ class ASR(nn.Module):
         c = cfg.sub_channels
         if cfg.time_stride not in (1, 2, 4):
             raise ValueError(f"time_stride must be 1, 2 or 4, got {cfg.time_stride}")
+        if cfg.ctc_upsample not in (1, 2):
+            raise ValueError(f"ctc_upsample must be 1 or 2, got {cfg.ctc_upsample}")
         # The convs keep their kernels whatever the stride, so a receiver of
         # one stride warm-starts another weight for weight.
         t1 = 1 if cfg.time_stride == 1 else 2
@@ -202,12 +209,17 @@ class ASR(nn.Module):
         f = ((cfg.n_mels + 1) // 2 + 1) // 2
         self.sub_proj = nn.Linear(c * f, cfg.d)
         self.blocks = nn.ModuleList(ConformerBlock(cfg) for _ in range(cfg.blocks))
-        self.head = nn.Linear(cfg.d, cfg.vocab)
+        self.head = nn.Linear(cfg.d, cfg.vocab * cfg.ctc_upsample)
 
-    def out_lengths(self, lengths: torch.Tensor) -> torch.Tensor:
+    def encoder_lengths(self, lengths: torch.Tensor) -> torch.Tensor:
+        """Conformer frames of inputs of ``lengths`` mel frames."""
         for _ in range(self._time_halvings):
             lengths = torch.div(lengths - 1, 2, rounding_mode="floor") + 1
         return lengths
+
+    def out_lengths(self, lengths: torch.Tensor) -> torch.Tensor:
+        """CTC frames of inputs of ``lengths`` mel frames."""
+        return self.encoder_lengths(lengths) * self.cfg.ctc_upsample
 
     def forward(self, mel: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
         """mel (B, T, n_mels) -> CTC logits (B, T', vocab)."""
@@ -217,10 +229,24 @@ class ASR(nn.Module):
         x = x + sinusoidal_pe(t, self.cfg.d, x.device)
         pad = None
         if lengths is not None:
-            pad = torch.arange(t, device=x.device)[None] >= self.out_lengths(lengths)[:, None]
+            pad = torch.arange(t, device=x.device)[None] >= self.encoder_lengths(lengths)[:, None]
         for blk in self.blocks:
             x = blk(x, pad)
-        return self.head(x)
+        y = self.head(x)   # (B, T', up * vocab): frame t's sub-frames side by side
+        return y.reshape(b, t * self.cfg.ctc_upsample, self.cfg.vocab)
+
+
+def upsample_head(state: dict[str, torch.Tensor], up: int, vocab: int = VOCAB_SIZE) -> dict[str, torch.Tensor]:
+    """An ASR state dict with its one-frame head tiled ``up`` times: every
+    sub-frame starts as the frame it came from, so a receiver warm-started
+    this way at first reads exactly what its base read (greedy CTC collapses
+    the repeats). A head that is already ``up`` frames wide is returned as is."""
+    w, b = state["head.weight"], state["head.bias"]
+    if w.shape[0] == up * vocab:
+        return state
+    if w.shape[0] != vocab:
+        raise ValueError(f"head of {w.shape[0]} outputs is neither {vocab} nor {up} x {vocab}")
+    return {**state, "head.weight": w.repeat(up, 1), "head.bias": b.repeat(up)}
 
 
 def count_params(m: nn.Module) -> int:
@@ -231,4 +257,4 @@ def config_dict(cfg) -> dict:
     return asdict(cfg)
 
 
-__all__ = ["TTS", "ASR", "TTSConfig", "ASRConfig", "length_regulate", "count_params", "BLANK"]
+__all__ = ["TTS", "ASR", "TTSConfig", "ASRConfig", "length_regulate", "upsample_head", "count_params", "BLANK"]
