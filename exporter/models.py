@@ -233,6 +233,8 @@ class ASR(nn.Module):
         for blk in self.blocks:
             x = blk(x, pad)
         y = self.head(x)   # (B, T', up * vocab): frame t's sub-frames side by side
+        if self.cfg.ctc_upsample == 1:   # no reshape: a one-frame receiver's graph stays as it was
+            return y
         return y.reshape(b, t * self.cfg.ctc_upsample, self.cfg.vocab)
 
 
