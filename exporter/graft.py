@@ -9,8 +9,10 @@ then fine-tunes that receiver on the new TTS (docs/profiles.md):
     artoo-finetune-asr --checkpoint runs/jr/hyb.pt ...
 
 The result is an ordinary checkpoint: the TTS's entries (weights, config,
-calibrated durations, step) with the receiver's ``asr`` and ``asr_cfg``.
-Optimiser and fine-tune state are dropped, since they belong to neither half.
+calibrated durations, step) with the receiver's ``asr``, ``asr_cfg`` and the
+record of the receiver's fine-tunes (``finetune``, whose ``--fpt`` says which
+profiles the export declares). Optimiser and run state are dropped, since
+they belong to neither half.
 """
 from __future__ import annotations
 
@@ -31,10 +33,13 @@ def graft(tts_ckpt: dict, asr_ckpt: dict, note: str = "") -> dict:
     for name, st, key in (("--tts", tts_ckpt, "tts"), ("--asr", asr_ckpt, "asr")):
         if st.get(key) is None:
             raise ValueError(f"{name} checkpoint holds no {key} weights")
-    # What the export keeps (weights, configs, durations, provenance), less the
-    # TTS checkpoint's receiver fine-tune, which describes its old receiver.
+    # What the export keeps (weights, configs, durations, provenance). The
+    # fine-tune record is the receiver's: the TTS checkpoint's describes its old one.
     out = strip_checkpoint(tts_ckpt)
     out.pop("finetune", None)
+    ft = strip_checkpoint(asr_ckpt).get("finetune")
+    if isinstance(ft, dict):
+        out["finetune"] = {k: v for k, v in ft.items() if k != "raw_asr"}   # --ema's training weights
     out["asr"] = asr_ckpt["asr"]
     if "asr_cfg" in asr_ckpt:
         out["asr_cfg"] = asr_ckpt["asr_cfg"]

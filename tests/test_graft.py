@@ -16,7 +16,8 @@ def _ckpt(seed: int, stride: int) -> dict:
     cfg = ASRConfig(time_stride=stride)
     return {"tts": TTS().state_dict(), "asr": ASR(cfg).state_dict(), "asr_cfg": cfg.__dict__.copy(),
             "step": seed, "duration_calibration": {"seed": seed},
-            "finetune": {"step": 7, "opt": {"state": "x"}}, "opt_tts": {"state": "y"}, "best": 0.5}
+            "finetune": {"step": 7 + seed, "args": {"fpt": f"{seed},6"}, "opt": {"state": "x"},
+                         "raw_asr": {"w": 0}}, "opt_tts": {"state": "y"}, "best": 0.5}
 
 
 def test_graft_takes_each_half_from_its_own_checkpoint(tmp_path):
@@ -29,7 +30,9 @@ def test_graft_takes_each_half_from_its_own_checkpoint(tmp_path):
     assert all(torch.equal(g["tts"][k], a["tts"][k]) for k in a["tts"])
     assert all(torch.equal(g["asr"][k], b["asr"][k]) for k in b["asr"])
     assert g["asr_cfg"]["time_stride"] == 2 and g["step"] == 1 and g["duration_calibration"] == {"seed": 1}
-    assert not {"finetune", "opt_tts", "best"} & set(g)              # the TTS run's own state is not the graft's
+    assert not {"opt_tts", "best"} & set(g)                         # the TTS run's own state is not the graft's
+    # the fine-tune record is the receiver's, without its run state
+    assert g["finetune"] == {"step": 9, "args": {"fpt": "2,6"}}
     assert str(tts_path) in g["graft"]
     TorchBundle.from_checkpoint(out)                                # loads: the receiver's config matches its weights
 
@@ -40,3 +43,13 @@ def test_graft_refuses_a_checkpoint_without_the_half_it_needs(tmp_path, capsys):
     assert graft_mod.main(["--tts", str(tmp_path / "none.pt"), "--asr", str(tmp_path / "none.pt"),
                            "--out", str(tmp_path / "g.pt")]) == 2
     assert capsys.readouterr().err.startswith("graft: no such checkpoint")
+
+
+def test_graft_declares_the_profiles_its_receiver_was_fine_tuned_for():
+    from exporter.export import decodable_profiles
+
+    fast_rx = _ckpt(3, 2)
+    fast_rx["finetune"]["args"]["fpt"] = "3,6"
+    assert decodable_profiles(graft_mod.graft(_ckpt(1, 4), fast_rx)) == ["fast", "normal", "robust"]
+    # a receiver never fine-tuned at another chip: the normal chip's profiles
+    assert decodable_profiles(graft_mod.graft(fast_rx, _ckpt(1, 4) | {"finetune": {"step": 1}})) == ["normal", "robust"]
