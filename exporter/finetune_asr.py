@@ -398,7 +398,7 @@ def load_models(a: argparse.Namespace) -> tuple[dict, TTS, ASR, dict | None]:
     asr_cfg = dict(base["asr_cfg"])
     if a.time_stride is not None:
         asr_cfg["time_stride"] = a.time_stride
-    if getattr(a, "ctc_upsample", None) is not None:
+    if a.ctc_upsample is not None:
         asr_cfg["ctc_upsample"] = a.ctc_upsample
     resume_st = None
     if a.resume and (a.out / "last.pt").is_file():   # the run's own receiver shape wins
