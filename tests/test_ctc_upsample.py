@@ -31,14 +31,20 @@ def test_two_frame_head_doubles_the_ctc_frames():
         ASR(ASRConfig(ctc_upsample=3))
 
 
+def _tiled_pair(seed: int) -> tuple[ASR, ASR]:
+    """A one-frame receiver and the two-frame receiver tiled from it."""
+    torch.manual_seed(seed)
+    base = ASR(ASRConfig()).eval()
+    up = ASR(ASRConfig(ctc_upsample=2)).eval()
+    up.load_state_dict(upsample_head(base.state_dict(), 2))
+    return base, up
+
+
 def test_padding_masks_encoder_frames_not_ctc_frames():
     # with the head tiled, a padded batch reads as the one-frame receiver reads
     # it: the attention mask counts conformer frames (37 mel frames: 10), not
     # CTC frames (20, which would unmask the padding)
-    torch.manual_seed(4)
-    base = ASR(ASRConfig()).eval()
-    up = ASR(ASRConfig(ctc_upsample=2)).eval()
-    up.load_state_dict(upsample_head(base.state_dict(), 2))
+    base, up = _tiled_pair(4)
     batch = torch.rand(2, 61, AUDIO.n_mels)
     batch[0, 37:] = 0.0
     lens = torch.tensor([37, 61])
@@ -52,10 +58,7 @@ def test_padding_masks_encoder_frames_not_ctc_frames():
 
 
 def test_tiled_head_reads_what_its_base_read():
-    torch.manual_seed(0)
-    base = ASR(ASRConfig()).eval()
-    up = ASR(ASRConfig(ctc_upsample=2)).eval()
-    up.load_state_dict(upsample_head(base.state_dict(), 2))
+    base, up = _tiled_pair(0)
     x = torch.rand(1, 143, AUDIO.n_mels)
     with torch.no_grad():
         a, b = base(x)[0], up(x)[0]
