@@ -16,8 +16,10 @@ and exact segments of the same ``--n`` random framed segments, spoken by
 * by ``--rx`` on the stretched log-mel (``repeat``: every frame twice; ``interp``: linear);
 * by ``--compare`` (a receiver with 20 ms CTC frames) plainly.
 
-Channels: none, pink noise at 5 and 0 dB, and an exponential reverb tail
-(RT60 0.6 s, direct-to-reverberant 0 dB), seeded per segment.
+Channels: none, pink noise at 5 and 0 dB, an exponential reverb tail
+(RT60 0.6 s, direct-to-reverberant 0 dB), and a small speaker 1 m away in an
+image-source shoebox (RT60 0.3-0.8 s, as bench_streams' simulated 1 m room)
+with pink noise at 10 dB; seeded per segment.
 """
 from __future__ import annotations
 
@@ -39,7 +41,7 @@ if not __package__ and str(REPO) not in sys.path:
 
 import numpy as np  # noqa: E402
 
-CHANNELS = ("clean", "pink_5dB", "pink_0dB", "reverb_0.6s")
+CHANNELS = ("clean", "pink_5dB", "pink_0dB", "reverb_0.6s", "room_1m_pink_10dB")
 
 
 def stretch(mel: np.ndarray, how: str) -> np.ndarray:
@@ -63,6 +65,12 @@ def channel(wav: np.ndarray, name: str, rng: np.random.Generator) -> np.ndarray:
         return wav
     if name.startswith("pink_"):
         return ch.add_noise(wav, float(name[5:-2]), "pink", rng).astype(np.float32)
+    if name == "room_1m_pink_10dB":
+        h = ch.shoebox_rir(float(rng.uniform(0.3, 0.8)), 1.0, rng)
+        dry = ch.active_power(wav)
+        wet = ch.convolve(ch.small_speaker(wav), h)
+        wet = wet * np.float32(np.sqrt(dry / max(ch.active_power(wet), 1e-20)))
+        return ch.add_noise(wet, 10.0, "pink", rng).astype(np.float32)
     if name.startswith("reverb_"):
         return ch.convolve(wav, ch.exp_rir(float(name[7:-1]), drr_db=0.0, rng=rng)).astype(np.float32)
     raise ValueError(name)
@@ -128,11 +136,11 @@ def main(argv: list[str] | None = None) -> int:
           f"token error rate %, exact segments in brackets")
     print(f"  plain / repeat / interp = {a.rx} on the log-mel as heard / each frame twice / interpolated"
           + (f"; compare = {a.compare} as heard" if cmp_rx is not None else ""))
-    print(f"{'chip':<7}{'channel':<13}" + "".join(f"{c:>16}" for c in cols))
+    print(f"{'chip':<7}{'channel':<19}" + "".join(f"{c:>16}" for c in cols))
     for prof in ("fast", "normal"):
         for cname in CHANNELS:
             cells = [res["cells"][f"{prof}/{cname}/{c}"] for c in cols]
-            print(f"{prof:<7}{cname:<13}" + "".join(f"{100 * x['ter']:>9.2f} ({x['exact']:>3})" for x in cells))
+            print(f"{prof:<7}{cname:<19}" + "".join(f"{100 * x['ter']:>9.2f} ({x['exact']:>3})" for x in cells))
     print(f"({res['wall_s']:.0f} s)")
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1))
