@@ -156,11 +156,16 @@ def build_models(ck: dict) -> tuple[TTS, ASR]:
     return tts.eval(), asr.eval()
 
 
+# What a fine-tune's resumable last.pt adds to its record (finetune_asr.RUN_STATE):
+# optimiser, schedule and --ema's training weights (a whole second receiver).
+FINETUNE_RUN_STATE = ("opt", "sched", "raw_asr")
+
+
 def strip_checkpoint(ck: dict) -> dict:
     """Only what inference and provenance need (no optimiser / scheduler / RNG)."""
     out = {k: ck[k] for k in CHECKPOINT_KEEP if k in ck}
     if isinstance(out.get("finetune"), dict):
-        out["finetune"] = {k: v for k, v in out["finetune"].items() if k not in ("opt", "sched")}
+        out["finetune"] = {k: v for k, v in out["finetune"].items() if k not in FINETUNE_RUN_STATE}
     return out
 
 

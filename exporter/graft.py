@@ -39,7 +39,7 @@ def graft(tts_ckpt: dict, asr_ckpt: dict, note: str = "") -> dict:
     out.pop("finetune", None)
     ft = strip_checkpoint(asr_ckpt).get("finetune")
     if isinstance(ft, dict):
-        out["finetune"] = {k: v for k, v in ft.items() if k != "raw_asr"}   # --ema's training weights
+        out["finetune"] = ft
     out["asr"] = asr_ckpt["asr"]
     if "asr_cfg" in asr_ckpt:
         out["asr_cfg"] = asr_ckpt["asr_cfg"]

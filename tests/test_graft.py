@@ -53,3 +53,12 @@ def test_graft_declares_the_profiles_its_receiver_was_fine_tuned_for():
     assert decodable_profiles(graft_mod.graft(_ckpt(1, 4), fast_rx)) == ["fast", "normal", "robust"]
     # a receiver never fine-tuned at another chip: the normal chip's profiles
     assert decodable_profiles(graft_mod.graft(fast_rx, _ckpt(1, 4) | {"finetune": {"step": 1}})) == ["normal", "robust"]
+
+
+def test_export_strips_a_resumable_fine_tune_to_its_record():
+    # exporting an --ema run's last.pt ships neither its optimiser nor its training weights
+    from exporter.export import strip_checkpoint
+
+    st = strip_checkpoint(_ckpt(1, 4))
+    assert st["finetune"] == {"step": 8, "args": {"fpt": "1,6"}}
+    assert not {"opt_tts", "best"} & set(st)
