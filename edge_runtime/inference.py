@@ -154,6 +154,13 @@ class ModelBundle:
         return manifest_format.decodable_profiles(self._manifest)
 
     @property
+    def asr_stretch(self) -> int:
+        """How many times the receiver may repeat each log-mel frame to read
+        chips that much shorter than it was trained on (artoo.json
+        "asr_stretch"; 1: never)."""
+        return manifest_format.asr_stretch(self._manifest)
+
+    @property
     def audio(self) -> AudioConfig:
         """The export's audio settings (artoo.json "audio"); the keys the
         graphs depend on equal the runtime's (checked at load)."""

@@ -40,15 +40,30 @@ GRAPH_IO: dict[str, dict[str, Any]] = {
 }
 
 
+def asr_stretch(manifest: dict[str, Any]) -> int:
+    """``asr_stretch`` of artoo.json: the receiver may also read a window from
+    its log-mel with every frame repeated this many times, which makes a chip
+    that many times shorter than a trained one look trained (the default
+    stride-4 receiver reads 30 ms chips so: docs/profiles.md). 1 (or absent):
+    plain reads only. Raises ModelError for a value that is not 1..4."""
+    got = manifest.get("asr_stretch", 1)
+    if isinstance(got, bool) or not isinstance(got, int) or not 1 <= got <= 4:
+        raise ModelError(f"{MANIFEST}: asr_stretch must be an integer 1..4, not {got!r}")
+    return got
+
+
 def decodable_profiles(manifest: dict[str, Any]) -> tuple[str, ...]:
     """The speaking-rate profiles (edge_runtime.profiles) the manifest's
-    receiver reads: those it lists, and any profile at the chip of one it
-    lists (an ASR reads chips, not names: robust's copies are normal chips).
+    receiver reads: those it lists, any profile at the chip of one it lists
+    (an ASR reads chips, not names: robust's copies are normal chips), and
+    with ``asr_stretch`` k any profile whose chip is 1/k of a listed one's.
     A manifest without the key predates the profiles: normal only."""
     got = manifest.get("profiles")
     names = set(got) if isinstance(got, list) and got else {"normal"}
     chips = {p.frames_per_token for n, p in PROFILES.items() if n in names}
-    return tuple(n for n, p in PROFILES.items() if n in names or p.frames_per_token in chips)
+    k = asr_stretch(manifest)
+    return tuple(n for n, p in PROFILES.items()
+                 if n in names or p.frames_per_token in chips or p.frames_per_token * k in chips)
 
 
 def asr_out_frames(time_stride: int, ctc_upsample: int = 1) -> str:
@@ -99,6 +114,10 @@ def read(path: str | Path) -> dict[str, Any]:
         raise ModelError(f"{path}: the manifest's vocabulary differs from edge_runtime.vocab "
                             f"({VOCAB_SIZE} tokens)")
     check_settings(manifest, path)
+    try:
+        asr_stretch(manifest)
+    except ModelError as e:
+        raise ModelError(f"{path}: {e}".replace(f"{path}: {MANIFEST}: ", f"{path}: ")) from None
     return manifest
 
 

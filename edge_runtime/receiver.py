@@ -161,6 +161,9 @@ class _Pending:
     longest: _Attempt | None = None
     attempts: list = field(default_factory=list)   # every window decoded (<= EARLY_ATTEMPTS)
     full_runs: int = 0         # windows given the full schedule so far (<= FINAL_WINDOWS in all)
+    # how the ASR reads this detection's windows: each log-mel frame this many
+    # times (1: plainly; Receiver._choose_reading); None until chosen
+    stretch: int | None = None
     final_read: bool = False   # _final's schedule has run (Receiver._last_reads: once)
     combined: bool = False     # the combined reads have run (once)
     # (word, level, erasures) -> decode_word result: windows of one detection
@@ -174,6 +177,14 @@ class _SegInfo:
     end: int
     posteriors: list[float]
     snr_db: float | None
+
+
+def _reading_confidence(lp: np.ndarray) -> float:
+    """Mean over CTC frames of the best label's log-probability (blank
+    included): how sure the ASR is of a reading. A reading at the wrong chip
+    is unsure throughout (benchmarks/chip_stretch.py: 0.05-0.5 nats a frame
+    below the right one's on whole segments, in noise down to -5 dB)."""
+    return float(np.mean(np.max(lp, axis=1))) if lp.size else -np.inf
 
 
 def _margins(lp: np.ndarray, frames: np.ndarray, labels: Sequence[int]) -> np.ndarray:
@@ -359,6 +370,10 @@ class Receiver:
         # token) of the profiles this bundle's ASR reads; a stand-in without
         # the list reads the default profile's.
         self.slot_fpts = profiles.chip_frames(getattr(bundle, "profiles", None))
+        # Stretched reads (artoo.json "asr_stretch"): a detection whose first
+        # window fails plainly is also read from its log-mel with every frame
+        # repeated, and keeps whichever reading the ASR is surer of.
+        self.asr_stretch = int(getattr(bundle, "asr_stretch", 1))
         # ASR input cap (after undoing drift): the model window plus the tail
         self.max_model_samples = self.frame.max_tts_frames * HOP + int(round(self.frame.tail_s * SR))
         self.latency = report_latency_samples(self.frame)
@@ -367,7 +382,8 @@ class Receiver:
         self.stats = dict(detections=0, decodes=0, segments=0, valid=0, invalid=0,
                           recovered=0, corrected=0, not_for_us=0, refused=0, duplicates=0,
                           acks=0, own=0, combined=0, equalized=0, dereverberated=0, matched=0, overflows=0, skipped_samples=0,
-                          late=0, stale_combined=0, inside=0, second_opinion=0, slot_words=0)
+                          late=0, stale_combined=0, inside=0, second_opinion=0, slot_words=0,
+                          stretched=0)
         # per sender: (chirp sample, seq) of its latest data frame heard (_superseded)
         self._heard_data: dict[int, tuple[int, int]] = {}
         self._buf = np.zeros(0, np.float32)
@@ -701,6 +717,8 @@ class Receiver:
             return _Attempt([], [], None, p.token_start, n)
         p.tried.add(self._key(n))
         att = self._decode(p, n)
+        if att.segment is None and p.stretch is None and att.logp is not None:
+            att = self._choose_reading(p, att)
         if att.segment is None and self._expected and att.logp is not None:
             att = self._match(p, att)
         p.attempts.append(att)
@@ -713,18 +731,51 @@ class Receiver:
     def _decode(self, p: _Pending, n: int, shift: int = 0) -> _Attempt:
         self.stats["decodes"] += 1
         start = p.token_start + shift
-        lp, n_real = self._asr(self._slice(start, start + n), p.drift, start, p.noise_mel)
+        lp, n_real = self._asr(self._slice(start, start + n), p.drift, start, p.noise_mel,
+                               stretch=p.stretch or 1)
         if lp is None:
             return _Attempt([], [], None, start, n, shift=shift)
         return self._read(p, lp, lp.argmax(axis=1), n_real, n, shift)
 
+    def _choose_reading(self, p: _Pending, att: _Attempt) -> _Attempt:
+        """Fix how this detection's windows are read, once, at its first
+        window that fails plainly (``att``). With ``asr_stretch`` k > 1 the
+        window is read again from its log-mel with every frame repeated k
+        times, which is how a receiver trained on 60 ms chips reads 30 ms
+        ones; the reading whose frames the ASR is surer of
+        (:func:`_reading_confidence`) is kept for every later read of the
+        detection. Each reading of a window is a separate word in the
+        false-accept budget, so one reading per detection keeps its schedule
+        (framing.false_accept_bound) as it was; the stretched window's greedy
+        word counts as one of its framing.EARLY_ATTEMPTS. On 60 random
+        segments a channel (benchmarks/chip_stretch.py's, seed 9): the
+        right reading in 60 of 60 at each chip in clean, pink 5 / 0 / -5 dB
+        and RT60 0.6 s, whole or 45 % of a segment; 50-53 of 60 fast chips
+        in the 1 m room (docs/profiles.md)."""
+        p.stretch = 1
+        if self.asr_stretch <= 1 or len(p.tried) >= framing.EARLY_ATTEMPTS:
+            return att
+        start = p.token_start + att.shift
+        self.stats["decodes"] += 1
+        lp, n_real = self._asr(self._slice(start, start + att.length), p.drift, start, p.noise_mel,
+                               stretch=self.asr_stretch)
+        assert att.logp is not None
+        if lp is None or _reading_confidence(lp) <= _reading_confidence(att.logp):
+            return att
+        p.stretch = self.asr_stretch
+        p.tried.add(-len(p.tried))           # an early attempt of its own (never a window key)
+        self.stats["stretched"] += 1
+        return self._read(p, lp, lp.argmax(axis=1), n_real, att.length, att.shift)
+
     def _asr(self, x: np.ndarray, drift: float, start: int,
-             noise_mel: np.ndarray | None = None, flip_late: bool = False) -> tuple[np.ndarray | None, int]:
+             noise_mel: np.ndarray | None = None, flip_late: bool = False,
+             stretch: int = 1) -> tuple[np.ndarray | None, int]:
         """CTC log-posteriors of the window ``x`` (receiver samples from
         ``start``, resampled by the detection's ``drift``), and the receiver
         samples they span; (None, 0) for a window too short or a model failure.
         ``noise_mel``: the noise before the chirp, for the tilt equaliser.
-        ``flip_late``: the other side of the late-tail gate (``_second_opinion``)."""
+        ``flip_late``: the other side of the late-tail gate (``_second_opinion``).
+        ``stretch``: every log-mel frame this many times (``_choose_reading``)."""
         n_real = len(x)
         ratio = 1.0
         if abs(drift) > 1e-3 and n_real > 1:
@@ -732,8 +783,9 @@ class Receiver:
             m = int(round(n_real / ratio))
             pos = np.arange(m, dtype=np.float64) * ratio
             x = np.interp(pos, np.arange(n_real, dtype=np.float64), x).astype(np.float32)
-        if len(x) > self.max_model_samples:   # never longer than the model's window + tail
-            x = x[: self.max_model_samples]
+        cap = self.max_model_samples // stretch   # never longer than the model's window + tail
+        if len(x) > cap:
+            x = x[:cap]
             n_real = min(n_real, int(round(len(x) * ratio)))
         if len(x) < HOP * 4:
             return None, 0
@@ -747,6 +799,8 @@ class Receiver:
                 self.stats["dereverberated"] += late
             else:
                 feats = logmel(normalize_rms(x))
+            if stretch > 1:
+                feats = np.repeat(feats, stretch, axis=0)
             lp = np.asarray(self.bundle.asr_logits(feats), np.float32)
         except Exception as e:  # a model failure must not stop the stream
             log.warning("ASR failed on the window at %.2f s: %s", start / SR, e)
@@ -835,7 +889,7 @@ class Receiver:
             return None
         start = p.token_start + w.shift
         lp, n_real = self._asr(self._slice(start, start + w.length), p.drift, start, p.noise_mel,
-                               flip_late=True)
+                               flip_late=True, stretch=p.stretch or 1)
         if lp is None:
             return None
         att = self._full_read(p, lp, n_real, w.length, w.shift)
@@ -891,7 +945,7 @@ class Receiver:
         groups = [[c] for c in best] + ([best] if len(best) >= 2 else [])
         for group in groups[: framing.COMBINED_READS]:
             mean = _coherent_mean([c[3] for c in group], cur_audio, lags=[c[1] for c in group])
-            lp, n_real = self._asr(mean, p.drift, a, p.noise_mel)
+            lp, n_real = self._asr(mean, p.drift, a, p.noise_mel, stretch=p.stretch or 1)
             if lp is None:
                 continue
             att = self._full_read(p, lp, n_real, cur.length, cur.shift)
@@ -977,7 +1031,9 @@ class Receiver:
         if frames < 4:
             return ()
         stride = max(1, int(round(n_real / (1.0 + drift) / HOP / frames)))
-        return tuple(f / stride for f in self.slot_fpts)
+        # a chip shorter than a CTC frame cannot be read slot by slot (a
+        # stretched bundle's 30 ms chip on a plain read)
+        return tuple(f / stride for f in self.slot_fpts if f >= stride)
 
     def _decode_span(self, lp: np.ndarray, body: list[int], peak: np.ndarray, f0: int, f1: int,
                      full: bool, memo: dict | None = None,

@@ -629,7 +629,8 @@ def _previous_variants(out: Path, ckpt_sha: str, keep_out: str) -> dict[str, dic
     return kept
 
 
-def build_manifest_base(ck: dict, ckpt_path: Path, ckpt_sha: str, source: Path, created: str) -> dict[str, Any]:
+def build_manifest_base(ck: dict, ckpt_path: Path, ckpt_sha: str, source: Path, created: str,
+                        asr_stretch: int = 1) -> dict[str, Any]:
     tts_cfg = asdict(_config(TTSConfig, ck.get("tts_cfg")))
     asr_cfg = asdict(_config(ASRConfig, ck.get("asr_cfg")))
     return {
@@ -642,6 +643,9 @@ def build_manifest_base(ck: dict, ckpt_path: Path, ckpt_sha: str, source: Path, 
         "griffin_lim": griffin_lim_settings(),
         "models": {"tts": tts_cfg, "asr": asr_cfg},
         "profiles": decodable_profiles(ck),
+        # the receiver's stretched reads (edge_runtime.manifest.asr_stretch):
+        # the export's choice, since the graph is the same either way
+        "asr_stretch": int(asr_stretch),
         "graphs": {},
         "checkpoint": {
             "file": ckpt_path.name,
@@ -679,12 +683,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quantize", choices=sorted(VARIANTS), default="int8",
                    help=f"int8 (default): tts.int8.onnx + asr.int8.onnx ({DEFAULT_INT8}); none: fp32 tts.onnx + asr.onnx")
     p.add_argument("--out", type=Path, default=Path("models"), help="output directory (default models/)")
+    p.add_argument("--asr-stretch", type=int, choices=(1, 2), default=1, metavar="K",
+                   help="let the receiver also read a window from its log-mel with every frame repeated K "
+                        "times, so that it decodes chips K times shorter than it was trained on (2: the "
+                        "fast profile on a receiver trained on normal chips; docs/profiles.md). Default 1")
     return p
 
 
 def export(checkpoint: Path, out: Path, quantize_mode: str = "int8", method: str | None = None,
-           say: Callable[[str], None] = print) -> dict[str, Any]:
-    """The whole export; returns the manifest. Raises ExportError."""
+           say: Callable[[str], None] = print, asr_stretch: int = 1) -> dict[str, Any]:
+    """The whole export; returns the manifest. Raises ExportError.
+    ``asr_stretch``: the manifest's ``asr_stretch`` (1: plain reads only)."""
+    if isinstance(asr_stretch, bool) or not isinstance(asr_stretch, int) or not 1 <= asr_stretch <= 4:
+        raise ExportError(f"asr_stretch must be an integer 1..4, not {asr_stretch!r}")
     variant = VARIANTS[quantize_mode]
     method = method or (DEFAULT_INT8 if variant == "int8" else "fp32")
     ck = load_checkpoint(checkpoint)
@@ -712,7 +723,7 @@ def export(checkpoint: Path, out: Path, quantize_mode: str = "int8", method: str
         ckpt_dst = place_checkpoint(checkpoint, ck, out)
         ckpt_sha = sha256_file(ckpt_dst)
         created = _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
-        manifest = build_manifest_base(ck, ckpt_dst, ckpt_sha, checkpoint, created)
+        manifest = build_manifest_base(ck, ckpt_dst, ckpt_sha, checkpoint, created, asr_stretch)
         (out / TOKENS_FILE).write_text(vocab.tokens_txt())
         manifest["tokens"] = {"file": TOKENS_FILE, "sha256": sha256_file(out / TOKENS_FILE)}
         manifest["verification"] = {"fp32_vs_torch": ver, "tolerance": TOLERANCE}
@@ -754,7 +765,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(name)s %(levelname)s %(message)s")
     try:
-        export(args.checkpoint, args.out, args.quantize, say=lambda s: print(f"artoo-export: {s}"))
+        export(args.checkpoint, args.out, args.quantize, say=lambda s: print(f"artoo-export: {s}"),
+               asr_stretch=args.asr_stretch)
     except ExportError as e:
         print(f"artoo-export: {e}", file=sys.stderr)
         return 1

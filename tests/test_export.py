@@ -32,7 +32,7 @@ from exporter.models import ASR, TTS  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 INT8_BUDGET = 2_500_000  # bytes, both int8 graphs together
 TOP_KEYS = {"format", "format_version", "created", "vocabulary", "audio", "frame", "griffin_lim", "models",
-            "profiles", "graphs", "checkpoint", "exporter", "tokens", "verification"}
+            "profiles", "asr_stretch", "graphs", "checkpoint", "exporter", "tokens", "verification"}
 
 
 def sha(p: Path) -> str:

@@ -238,9 +238,9 @@ def test_a_failed_detection_gets_one_second_opinion(tx, bundle, monkeypatch):
     flips = []
     real = Receiver._asr
 
-    def counting(self, x, drift, start, noise_mel=None, flip_late=False):
+    def counting(self, x, drift, start, noise_mel=None, flip_late=False, stretch=1):
         flips.append(flip_late)
-        return real(self, x, drift, start, noise_mel, flip_late)
+        return real(self, x, drift, start, noise_mel, flip_late, stretch)
 
     monkeypatch.setattr(Receiver, "_asr", counting)
     good = tx.synthesize("second opinion")

@@ -1,0 +1,145 @@
+"""Stretched reads: a receiver trained on 60 ms chips reads 30 ms ones from
+its log-mel with every frame repeated (artoo.json "asr_stretch",
+Receiver._choose_reading), one reading per detection."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edge_runtime import Receiver, Transmitter, framing, manifest
+from edge_runtime.inference import ModelBundle, ModelError
+from edge_runtime.seqstate import SeqStore
+
+from helpers import feed_all, silence
+
+REPO = Path(__file__).resolve().parents[1]
+MODELS = REPO / "models"
+needs_models = pytest.mark.skipif(not (MODELS / "artoo.json").exists(), reason="models/ not exported")
+TEXTS = ("<STOP> go", "66yx88b7", "turn left 90 then stop")
+
+
+def _copy_with(tmp: Path, **keys) -> Path:
+    """models/ copied to ``tmp`` with ``keys`` set in its manifest (the
+    graphs and their checksums are untouched)."""
+    out = tmp / "m"
+    out.mkdir()
+    for f in MODELS.iterdir():
+        if f.is_file():
+            shutil.copy(f, out / f.name)
+    m = json.loads((out / "artoo.json").read_text())
+    m.update(keys)
+    (out / "artoo.json").write_text(json.dumps(m))
+    return out
+
+
+class _Plain:
+    """A bundle as ``inner`` but without stretched reads."""
+
+    asr_stretch = 1
+
+    def __init__(self, inner: ModelBundle) -> None:
+        self._inner = inner
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+
+@pytest.fixture(scope="module")
+def stretched(tmp_path_factory) -> ModelBundle:
+    return ModelBundle.load(str(_copy_with(tmp_path_factory.mktemp("st"), asr_stretch=2)))
+
+
+def _stream(bundle: ModelBundle, profile: str, texts=TEXTS, noise: float = 0.003, seed: int = 0) -> np.ndarray:
+    tx = Transmitter(bundle=bundle, profile=profile, seq_store=SeqStore(persist=False, start=0))
+    parts = [silence(0.4)]
+    for t in texts:
+        parts += [tx.synthesize(t), silence(0.6)]
+    x = np.concatenate(parts)
+    return (x + noise * np.random.default_rng(seed).standard_normal(len(x))).astype(np.float32)
+
+
+def test_the_manifest_declares_the_chip_a_stretch_reads():
+    base = {"profiles": ["normal", "robust"]}
+    assert manifest.decodable_profiles(base) == ("normal", "robust")
+    assert manifest.asr_stretch(base) == 1
+    assert manifest.decodable_profiles({**base, "asr_stretch": 2}) == ("fast", "normal", "robust")
+    # 1/3 of a 60 ms chip is no profile's chip
+    assert manifest.decodable_profiles({**base, "asr_stretch": 3}) == ("normal", "robust")
+    for bad in (0, 5, "2", True, 1.5):
+        with pytest.raises(ModelError, match="asr_stretch must be an integer 1..4"):
+            manifest.asr_stretch({**base, "asr_stretch": bad})
+
+
+@needs_models
+def test_a_bad_stretch_is_refused_at_load(tmp_path):
+    with pytest.raises(ModelError, match=r"artoo.json: asr_stretch must be an integer 1..4, not 7"):
+        ModelBundle.load(str(_copy_with(tmp_path, asr_stretch=7)), roles=("asr",))
+
+
+def test_the_exporter_refuses_a_bad_stretch(tmp_path, capsys):
+    from exporter import export as ex
+
+    with pytest.raises(SystemExit) as e:
+        ex.build_parser().parse_args(["--asr-stretch", "3"])
+    assert e.value.code == 2
+    with pytest.raises(ex.ExportError, match="asr_stretch must be an integer 1..4"):
+        ex.export(tmp_path / "missing.pt", tmp_path, asr_stretch=0)
+
+
+@needs_models
+def test_a_stretched_receiver_reads_fast_chips(stretched):
+    x = _stream(stretched, "fast")
+    rx = Receiver(bundle=stretched)
+    got = [(m.text, m.valid) for m in feed_all(rx, x)]
+    assert got == [(t, True) for t in TEXTS]
+    assert rx.stats["stretched"] == len(TEXTS)
+    # the same audio read plainly only: the 30 ms chips are not read
+    plain = Receiver(bundle=_Plain(stretched))
+    assert not [m for m in feed_all(plain, x) if m.valid]
+    assert plain.stats["stretched"] == 0
+
+
+@needs_models
+def test_a_normal_message_never_takes_the_stretched_read(stretched):
+    """A window that decodes plainly is never read stretched: the default
+    profile costs what it did (same ASR calls as a plain receiver)."""
+    x = _stream(stretched, "normal")
+    rx, plain = Receiver(bundle=stretched), Receiver(bundle=_Plain(stretched))
+    got = [(m.text, m.valid) for m in feed_all(rx, x)]
+    assert got == [(t, True) for t in TEXTS] == [(m.text, m.valid) for m in feed_all(plain, x)]
+    assert rx.stats["stretched"] == 0 and rx.stats["decodes"] == plain.stats["decodes"]
+
+
+@needs_models
+def test_the_stretched_read_is_one_of_the_early_attempts(stretched, monkeypatch):
+    """A fast message too noisy to decode: the greedy words its detection
+    tries before the final schedule, plain and stretched, count against
+    framing.EARLY_ATTEMPTS (the false-accept budget; cut to 2 here, so the
+    choice's two readings use it up), and once the stretched reading is
+    chosen every later read of the detection is stretched."""
+    monkeypatch.setattr(framing, "EARLY_ATTEMPTS", 2)
+    greedy, reads = [], []
+    real_read, real_asr = Receiver._read, Receiver._asr
+
+    def read(self, p, lp, best, n_real, n, shift, full=False):
+        if not full and not p.final_read:
+            greedy.append(p.chirp_start)
+        return real_read(self, p, lp, best, n_real, n, shift, full)
+
+    def asr(self, x, drift, start, noise_mel=None, flip_late=False, stretch=1):
+        reads.append(stretch)
+        return real_asr(self, x, drift, start, noise_mel, flip_late, stretch)
+
+    monkeypatch.setattr(Receiver, "_read", read)
+    monkeypatch.setattr(Receiver, "_asr", asr)
+    x = _stream(stretched, "fast", texts=("a message lost in noise",), noise=0.5, seed=3)
+    rx = Receiver(bundle=stretched)
+    assert not [m for m in feed_all(rx, x) if m.valid]
+    assert rx.stats["detections"] == 1 and rx.stats["stretched"] == 1
+    assert len(greedy) == 2
+    # chosen once: the first window plainly, then stretched, and every read after it
+    assert reads[:2] == [1, 2] and len(reads) > 2 and set(reads[2:]) == {2}
