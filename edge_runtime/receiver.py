@@ -717,7 +717,7 @@ class Receiver:
             return _Attempt([], [], None, p.token_start, n)
         p.tried.add(self._key(n))
         att = self._decode(p, n)
-        if att.segment is None and p.stretch is None and att.logp is not None:
+        if att.segment is None and att.logp is not None:
             att = self._choose_reading(p, att)
         if att.segment is None and self._expected and att.logp is not None:
             att = self._match(p, att)
@@ -738,34 +738,51 @@ class Receiver:
         return self._read(p, lp, lp.argmax(axis=1), n_real, n, shift)
 
     def _choose_reading(self, p: _Pending, att: _Attempt) -> _Attempt:
-        """Fix how this detection's windows are read, once, at its first
-        window that fails plainly (``att``). With ``asr_stretch`` k > 1 the
-        window is read again from its log-mel with every frame repeated k
-        times, which is how a receiver trained on 60 ms chips reads 30 ms
-        ones; the reading whose frames the ASR is surer of
-        (:func:`_reading_confidence`) is kept for every later read of the
-        detection. Each reading of a window is a separate word in the
-        false-accept budget, so one reading per detection keeps its schedule
-        (framing.false_accept_bound) as it was; the stretched window's greedy
-        word counts as one of its framing.EARLY_ATTEMPTS. On 60 random
-        segments a channel (benchmarks/chip_stretch.py's, seed 9): the
-        right reading in 60 of 60 at each chip in clean, pink 5 / 0 / -5 dB
-        and RT60 0.6 s, whole or 45 % of a segment; 50-53 of 60 fast chips
-        in the 1 m room (docs/profiles.md)."""
-        p.stretch = 1
+        """With ``asr_stretch`` k > 1, the other reading of a window that
+        failed (``att``): read plainly, or from its log-mel with every frame
+        repeated k times, which is how a receiver trained on 60 ms chips reads
+        30 ms ones. The reading whose frames the ASR is surer of
+        (:func:`_reading_confidence`, over the same audio) becomes the
+        detection's (``p.stretch``): every later read starts with it, and the
+        final schedule, the combined reads and the second opinion use it.
+        The other reading's greedy word is tried at a detection's first failed
+        window whichever reading wins (a fast message whose stretched word
+        decodes although its plain read looked surer), and later only when
+        that reading wins. Every such word is one of the detection's
+        framing.EARLY_ATTEMPTS, and the full-schedule reads are counted per
+        window whatever their reading, so framing.false_accept_bound holds
+        as it is. Deciding at every failed window, not once, lets a longer
+        window overrule a short first one (the misreadings of one-shot
+        choices on 0.6 s windows: docs/profiles.md)."""
+        first = p.stretch is None
+        cur = p.stretch = p.stretch or 1
         if self.asr_stretch <= 1 or len(p.tried) >= framing.EARLY_ATTEMPTS:
             return att
+        other = self.asr_stretch if cur == 1 else 1
         start = p.token_start + att.shift
         self.stats["decodes"] += 1
         lp, n_real = self._asr(self._slice(start, start + att.length), p.drift, start, p.noise_mel,
-                               stretch=self.asr_stretch)
-        assert att.logp is not None
-        if lp is None or _reading_confidence(lp) <= _reading_confidence(att.logp):
+                               stretch=other)
+        if lp is None:
             return att
-        p.stretch = self.asr_stretch
-        p.tried.add(-len(p.tried))           # an early attempt of its own (never a window key)
-        self.stats["stretched"] += 1
-        return self._read(p, lp, lp.argmax(axis=1), n_real, att.length, att.shift)
+        assert att.logp is not None
+        (st, st_n), (pl, pl_n) = ((lp, n_real), (att.logp, att.n_real)) if other > 1 else \
+            ((att.logp, att.n_real), (lp, n_real))
+        # over the same audio: a stretched read is capped at half the model
+        # window, and the plain read's frames past that (a long window's
+        # reverberant or noisy end) would weigh on its confidence alone
+        pl = pl[: max(1, int(round(pl.shape[0] * min(1.0, st_n / max(pl_n, 1)))))]
+        stretched_surer = _reading_confidence(st) > _reading_confidence(pl)
+        other_wins = stretched_surer == (other > 1)
+        if not (other_wins or first):
+            return att
+        p.tried.add(-len(p.tried) - 1)       # an early attempt of its own (never a window key)
+        alt = self._read(p, lp, lp.argmax(axis=1), n_real, att.length, att.shift)
+        if alt.segment is None and not other_wins:
+            return att
+        p.stretch = other
+        self.stats["stretched"] += other > 1
+        return alt
 
     def _asr(self, x: np.ndarray, drift: float, start: int,
              noise_mel: np.ndarray | None = None, flip_late: bool = False,
