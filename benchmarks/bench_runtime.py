@@ -12,7 +12,9 @@ onnxruntime are imported, and the ONNX sessions get 1 intra-op thread. Figures:
   Broken down into TTS (ONNX) and Griffin-Lim.
 * RX decode of one 20-character message window (first token .. end + tail):
   log-mel + ASR (ONNX) + greedy CTC + Reed-Solomon decode and frame parse
-  (framing.parse_segment); median; target <= 5 ms.
+  (framing.parse_segment); median; target <= 5 ms. Beside it the whole
+  Receiver on that transmission, and, for models that decode the fast
+  profile, on the same message spoken fast.
 * ``artoo-rx --input stream.wav --json`` on a 60 s stream (14 messages, real
   noise at 10 dB) as a subprocess: wall time including start-up (Python,
   imports, model load, WAV load) / 60 s = real-time factor, median of
@@ -130,6 +132,23 @@ def bench_rx(bundle, runs: int) -> dict:
     got = receiver()
     res["receiver_ok"] = any(mm.valid and mm.text == TEXT20 for mm in got)
     res["receiver_one_message"] = _stats(timed(receiver, max(5, runs // 3), warmup=1))
+    if "fast" in getattr(bundle, "profiles", ()):
+        # the same message at the fast profile: a stride-4 receiver with
+        # stretched reads (artoo.json asr_stretch) reads its window twice
+        fast = Transmitter(bundle=bundle, profile="fast").synthesize(TEXT20)
+
+        def receiver_fast():
+            rx = Receiver(bundle=bundle)
+            out = []
+            for i in range(0, len(fast), 1600):
+                out += rx.feed(fast[i: i + 1600])
+            return out + rx.flush(), rx.stats
+
+        got, st = receiver_fast()
+        res["receiver_fast_ok"] = any(mm.valid and mm.text == TEXT20 for mm in got)
+        res["receiver_fast_decodes"] = int(st["decodes"])
+        res["receiver_fast_stretched"] = int(st.get("stretched", 0))
+        res["receiver_one_fast_message"] = _stats(timed(receiver_fast, max(5, runs // 3), warmup=1))
     return res
 
 
@@ -266,7 +285,10 @@ def format_report(r: dict) -> str:
              f"mel {rx['mel']['median_ms']:.2f} ms, ASR {rx['asr']['median_ms']:.2f} ms "
              f"(decode min {rx['decode']['min_ms']:.2f}, p90 {rx['decode']['p90_ms']:.2f} ms); "
              f"whole Receiver on that transmission {rx['receiver_one_message']['median_ms']:.1f} ms "
-             f"({'valid' if rx['receiver_ok'] else 'NOT decoded'})")
+             f"({'valid' if rx['receiver_ok'] else 'NOT decoded'})"
+             + (f"; at the fast profile {rx['receiver_one_fast_message']['median_ms']:.1f} ms "
+                f"({'valid' if rx['receiver_fast_ok'] else 'NOT decoded'}, {rx['receiver_fast_decodes']} ASR reads, "
+                f"{rx['receiver_fast_stretched']} stretched)" if "receiver_one_fast_message" in rx else ""))
     L.append(f"  artoo-rx: `{cli['command']}`: wall {', '.join(f'{w:.2f}' for w in cli['wall_s'])} s "
              f"(median {cli['wall_median_s']:.2f} s; start-up alone ~{r['startup_s']:.2f} s); "
              f"valid messages {cli['valid_decoded']} of {cli['messages_in_stream']} sent; "

@@ -14,7 +14,11 @@ and exact segments of the same ``--n`` random framed segments, spoken by
 
 * by ``--rx`` plainly;
 * by ``--rx`` on the stretched log-mel (``repeat``: every frame twice; ``interp``: linear);
-* by ``--compare`` (a receiver with 20 ms CTC frames) plainly.
+* by ``--compare`` (a receiver with 20 ms CTC frames) plainly;
+
+and, per chip and channel, how often the Receiver's choice between the
+plain and the repeated reading (the one whose frames the ASR is surer of:
+``Receiver._choose_reading``) picks the chip's own.
 
 Channels: none, pink noise at 5 and 0 dB, an exponential reverb tail
 (RT60 0.6 s, direct-to-reverberant 0 dB), and a small speaker 1 m away in an
@@ -95,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     from edge_runtime.inference import ModelBundle
     from edge_runtime.mel import logmel, normalize_rms
     from edge_runtime.profiles import PROFILES
+    from edge_runtime.receiver import _reading_confidence
     from edge_runtime.seqstate import SeqStore
     from exporter.metrics import edit_distance
 
@@ -112,7 +117,8 @@ def main(argv: list[str] | None = None) -> int:
         "interp": (rx, lambda m: stretch(m, "interp"))}
     if cmp_rx is not None:
         readers["compare"] = (cmp_rx, lambda m: m)
-    res: dict = {"rx": a.rx, "compare": a.compare, "tts": a.tts, "n": a.n, "seed": a.seed, "cells": {}}
+    res: dict = {"rx": a.rx, "compare": a.compare, "tts": a.tts, "n": a.n, "seed": a.seed, "cells": {},
+                 "choice": {}}
     for prof in ("fast", "normal"):
         scale = PROFILES[prof].length_scale
         clean = []
@@ -122,13 +128,20 @@ def main(argv: list[str] | None = None) -> int:
         for ci, cname in enumerate(CHANNELS):
             mels = [logmel(normalize_rms(channel(w, cname, np.random.default_rng([a.seed, ci, k]))))
                     for k, w in enumerate(clean)]
+            conf: dict[str, list[float]] = {}
             for rname, (b, f) in readers.items():
                 edits = total = exact = 0
                 for s, m in zip(segs, mels):
-                    hyp = vocab.ctc_greedy(b.asr_logits(f(m)).argmax(axis=1).tolist())
+                    lp = b.asr_logits(f(m))
+                    conf.setdefault(rname, []).append(_reading_confidence(lp))
+                    hyp = vocab.ctc_greedy(lp.argmax(axis=1).tolist())
                     e = edit_distance(list(s), hyp)
                     edits, total, exact = edits + e, total + len(s), exact + (e == 0)
                 res["cells"][f"{prof}/{cname}/{rname}"] = {"ter": edits / total, "exact": exact}
+            # the Receiver's choice between the plain and the repeated reading
+            # (Receiver._choose_reading): right when it picks the chip's own
+            surer = np.array(conf["repeat"]) > np.array(conf["plain"])
+            res["choice"][f"{prof}/{cname}"] = int((surer if prof == "fast" else ~surer).sum())
     res["wall_s"] = time.time() - t0
 
     cols = list(readers)
@@ -136,11 +149,14 @@ def main(argv: list[str] | None = None) -> int:
           f"token error rate %, exact segments in brackets")
     print(f"  plain / repeat / interp = {a.rx} on the log-mel as heard / each frame twice / interpolated"
           + (f"; compare = {a.compare} as heard" if cmp_rx is not None else ""))
-    print(f"{'chip':<7}{'channel':<19}" + "".join(f"{c:>16}" for c in cols))
+    print(f"  choice = segments whose reading the Receiver would pick right (plain for normal chips, "
+          f"repeat for fast; Receiver._choose_reading), of {a.n}")
+    print(f"{'chip':<7}{'channel':<19}" + "".join(f"{c:>16}" for c in cols) + f"{'choice':>9}")
     for prof in ("fast", "normal"):
         for cname in CHANNELS:
             cells = [res["cells"][f"{prof}/{cname}/{c}"] for c in cols]
-            print(f"{prof:<7}{cname:<19}" + "".join(f"{100 * x['ter']:>9.2f} ({x['exact']:>3})" for x in cells))
+            print(f"{prof:<7}{cname:<19}" + "".join(f"{100 * x['ter']:>9.2f} ({x['exact']:>3})" for x in cells)
+                  + f"{res['choice'][f'{prof}/{cname}']:>9}")
     print(f"({res['wall_s']:.0f} s)")
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1))
