@@ -31,9 +31,10 @@ symbols a second, for near, quiet rooms; normal (default) 60 ms chips and
 FEC 2; robust speaks each segment three times at normal's chip (a third of
 the rate; receivers average the copies, for -10 dB noise and long echoes).
 --fec overrides the profile's level. Receivers are told nothing, but their
-models must decode the profile's chip: the default models decode normal and
-robust, models/multirate all three (use it on every robot); a profile the
-models cannot decode is refused (exit 2).
+models must decode the profile's chip: the default models decode all three
+(fast chips by stretched reads), as does models/multirate, which reads fast
+chips in rooms better and costs more to receive; a profile the models cannot
+decode is refused (exit 2).
 
 Text rule: `<CMD>` tokens (e.g. <STOP>, <LEFT>) are matched case-insensitively,
 letters are case-folded, accents are stripped (é -> e), whitespace runs become
@@ -86,7 +87,7 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--profile", choices=list(profiles.PROFILES), default=profiles.DEFAULT_PROFILE,
                    help="speaking rate: fast (30 ms chips), normal (60 ms, default) or robust "
                         "(normal chips, every segment 3 times); the models must decode it "
-                        "(the default models: normal and robust; models/multirate all three)")
+                        "(the default models and models/multirate decode all three)")
     p.add_argument("--fec", type=int, choices=framing.LEVELS, default=None,
                    help=f"error-correction level: 1 light, 2 default, 3 strong (default {framing.DEFAULT_LEVEL})")
     p.add_argument("--reliable", action="store_true",

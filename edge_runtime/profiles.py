@@ -7,9 +7,13 @@ many times each segment is spoken (``copies``). The receiver is told nothing
 and the framing carries nothing profile-specific, but an ASR reads only the
 chips it was trained on: the export says which profiles (``artoo.json``
 "profiles"), and a profile at the chip of a listed one reads as well
-(edge_runtime.manifest.decodable_profiles). The default models decode
-``normal`` and ``robust``; ``models/multirate`` (20 ms CTC frames, so even
-the 30 ms chip gets 1.5 frames a token) decodes all three.
+(edge_runtime.manifest.decodable_profiles). The default models' receiver
+was trained on 60 ms chips (``normal``, and ``robust``'s copies) and reads
+``fast`` ones from its log-mel with every frame repeated twice
+(``"asr_stretch": 2``; Receiver._choose_reading picks the reading per
+detection); ``models/multirate`` (20 ms CTC frames, so even the 30 ms chip
+gets 1.5 frames a token) reads all three plainly, and fast chips in rooms
+better (docs/profiles.md).
 
 =======  =====  ===========  ======  ======  ================================================
 profile  chip   length_scale  --fec  copies  for

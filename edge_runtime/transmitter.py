@@ -82,7 +82,8 @@ class Transmitter:
             where = getattr(bundle, "models_dir", "these models")
             raise profiles.ProfileError(
                 f"profile {self.profile.name}: the models in {where} decode {', '.join(known)} only; "
-                f"use models trained across the profiles (e.g. --models models/multirate) on every robot")
+                f"use models that decode it (the shipped models/ and models/multirate decode every profile) "
+                f"on every robot")
         self.bundle = bundle
         self.audio = getattr(bundle, "audio", AUDIO)
         self.frame = getattr(bundle, "frame", FRAME)

@@ -14,10 +14,12 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import json
 import os
 import shutil
 import subprocess
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -72,6 +74,24 @@ class PSBundle:
             z = z - z.max()
             out[2 * j] = z - np.log(np.exp(z).sum())
         return out
+
+
+MODELS = Path(__file__).resolve().parents[1] / "models"
+
+
+def models_copy(tmp: Path, **keys) -> Path:
+    """The shipped models/ copied into ``tmp``/m with ``keys`` set in its
+    manifest (the graphs and their checksums untouched): a bundle that
+    declares other settings than the shipped one, e.g. ``asr_stretch=1``."""
+    out = Path(tmp) / "m"
+    out.mkdir()
+    for f in MODELS.iterdir():
+        if f.is_file():
+            shutil.copy(f, out / f.name)
+    m = json.loads((out / "artoo.json").read_text())
+    m.update(keys)
+    (out / "artoo.json").write_text(json.dumps(m))
+    return out
 
 
 def silence(s: float) -> np.ndarray:

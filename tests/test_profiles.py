@@ -12,7 +12,7 @@ from edge_runtime import framing, profiles, vocab
 from edge_runtime.config import AUDIO, FRAME
 from edge_runtime.seqstate import SeqStore
 
-from helpers import feed_all, silence
+from helpers import feed_all, models_copy, silence
 
 REPO = Path(__file__).resolve().parents[1]
 MULTIRATE = REPO / "models" / "multirate"       # the receiver trained across the profiles
@@ -112,19 +112,24 @@ def bundle():
 
 
 @needs_models
-def test_models_declare_the_profiles_they_decode(bundle):
+def test_models_declare_the_profiles_they_decode(bundle, tmp_path):
     from edge_runtime import Transmitter
     from edge_runtime.inference import ModelBundle
 
     default = ModelBundle.load(str(REPO / "models"), roles=("tts",))
-    # robust speaks normal chips (three copies): the default receiver reads it
-    assert default.profiles == ("normal", "robust") and bundle.profiles == ("fast", "normal", "robust")
+    # the default's receiver was trained on normal chips (robust speaks them,
+    # three copies) and reads fast ones stretched (artoo.json asr_stretch 2)
+    assert default.profiles == bundle.profiles == ("fast", "normal", "robust")
+    assert default.manifest["profiles"] == ["normal", "robust"] and default.asr_stretch == 2
     assert default.manifest["models"]["asr"]["time_stride"] == 4
-    assert bundle.manifest["models"]["asr"]["time_stride"] == 2
-    Transmitter(bundle=default)                                  # normal: fine
-    Transmitter(bundle=default, profile="robust")
-    with pytest.raises(profiles.ProfileError, match="decode normal, robust only.*models/multirate"):
-        Transmitter(bundle=default, profile="fast")
+    assert bundle.manifest["models"]["asr"]["time_stride"] == 2 and bundle.asr_stretch == 1
+    for name in profiles.PROFILES:
+        Transmitter(bundle=default, profile=name)
+    plain = ModelBundle.load(str(models_copy(tmp_path, asr_stretch=1)), roles=("tts",))
+    assert plain.profiles == ("normal", "robust")
+    Transmitter(bundle=plain, profile="robust")
+    with pytest.raises(profiles.ProfileError, match="decode normal, robust only"):
+        Transmitter(bundle=plain, profile="fast")
 
 
 @needs_models
@@ -181,7 +186,8 @@ def test_artoo_tx_refuses_a_profile_its_models_cannot_decode(tmp_path):
     import subprocess
     import sys
 
-    r = subprocess.run([sys.executable, "-m", "edge_runtime.cli_tx", "--profile", "fast",
+    plain = models_copy(tmp_path, asr_stretch=1)      # a receiver without stretched reads
+    r = subprocess.run([sys.executable, "-m", "edge_runtime.cli_tx", "--profile", "fast", "--models", str(plain),
                         "--out", str(tmp_path / "x.wav"), "go"], capture_output=True, text=True,
                        cwd=str(REPO), env={"PATH": "/usr/bin:/bin", "ARTOO_STATE_DIR": str(tmp_path)})
     assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr

@@ -33,7 +33,9 @@ def bundles() -> tuple[ModelBundle, ModelBundle]:
 
 def test_two_transmitters_two_receivers(bundles):
     default, multirate = bundles
-    assert default.profiles == ("normal", "robust") and multirate.profiles == ("fast", "normal", "robust")
+    # both decode every profile: the default reads fast chips stretched (asr_stretch 2)
+    assert default.profiles == multirate.profiles == ("fast", "normal", "robust")
+    assert default.asr_stretch == 2 and multirate.asr_stretch == 1
     tokens = [2, *np.random.default_rng(4).integers(6, 128, size=30).tolist(), 3]
     a, b = default.tts_mel(tokens), multirate.tts_mel(tokens)
     assert a.shape != b.shape or not np.allclose(a, b, atol=1e-3)                  # another transmitter

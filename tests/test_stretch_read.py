@@ -3,8 +3,6 @@ its log-mel with every frame repeated (artoo.json "asr_stretch",
 Receiver._choose_reading), one reading per detection."""
 from __future__ import annotations
 
-import json
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -14,26 +12,12 @@ from edge_runtime import Receiver, Transmitter, framing, manifest
 from edge_runtime.inference import ModelBundle, ModelError
 from edge_runtime.seqstate import SeqStore
 
-from helpers import feed_all, silence
+from helpers import feed_all, models_copy, silence
 
 REPO = Path(__file__).resolve().parents[1]
 MODELS = REPO / "models"
 needs_models = pytest.mark.skipif(not (MODELS / "artoo.json").exists(), reason="models/ not exported")
 TEXTS = ("<STOP> go", "66yx88b7", "turn left 90 then stop")
-
-
-def _copy_with(tmp: Path, **keys) -> Path:
-    """models/ copied to ``tmp`` with ``keys`` set in its manifest (the
-    graphs and their checksums are untouched)."""
-    out = tmp / "m"
-    out.mkdir()
-    for f in MODELS.iterdir():
-        if f.is_file():
-            shutil.copy(f, out / f.name)
-    m = json.loads((out / "artoo.json").read_text())
-    m.update(keys)
-    (out / "artoo.json").write_text(json.dumps(m))
-    return out
 
 
 class _Plain:
@@ -49,8 +33,11 @@ class _Plain:
 
 
 @pytest.fixture(scope="module")
-def stretched(tmp_path_factory) -> ModelBundle:
-    return ModelBundle.load(str(_copy_with(tmp_path_factory.mktemp("st"), asr_stretch=2)))
+def stretched() -> ModelBundle:
+    """The shipped default: the stride-4 receiver with stretched reads."""
+    b = ModelBundle.load(str(MODELS))
+    assert b.asr_stretch == 2 and b.manifest["models"]["asr"]["time_stride"] == 4
+    return b
 
 
 def _stream(bundle: ModelBundle, profile: str, texts=TEXTS, noise: float = 0.003, seed: int = 0) -> np.ndarray:
@@ -77,7 +64,7 @@ def test_the_manifest_declares_the_chip_a_stretch_reads():
 @needs_models
 def test_a_bad_stretch_is_refused_at_load(tmp_path):
     with pytest.raises(ModelError, match=r"artoo.json: asr_stretch must be an integer 1..4, not 7"):
-        ModelBundle.load(str(_copy_with(tmp_path, asr_stretch=7)), roles=("asr",))
+        ModelBundle.load(str(models_copy(tmp_path, asr_stretch=7)), roles=("asr",))
 
 
 def test_the_exporter_refuses_a_bad_stretch(tmp_path, capsys):
