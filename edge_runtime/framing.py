@@ -71,7 +71,11 @@ slot, every codeword length, never at the SLOT_SKIP largest erasure counts:
 1.8e-9 per chip length the bundle reads) sums to 9.4e-7 wrong-valid
 segments per detection, under the 1e-6 target, before the structural
 checks (header digit ranges: 1/8; speakable parity; dest filter) that reject
-most of the remaining words. A segmented message additionally needs its
+most of the remaining words. A bundle with stretched reads (artoo.json
+``asr_stretch``: Receiver._choose_reading) reads a failed window both ways:
+each extra greedy word is one of the EARLY_ATTEMPTS, and the full-schedule
+reads count per window whichever reading they use, so the sum is the same
+(with a second slot grid: 9.39e-7). A segmented message additionally needs its
 CRC-16 (2^-16) over the reassembled message; an authenticated one its tag
 (2^-36 against forgery). A robot waiting for an ACK also matches the one
 ACK frame it expects (:mod:`edge_runtime.expect`), which adds at most
