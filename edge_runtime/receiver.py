@@ -5,6 +5,9 @@ Pipeline per segment transmission::
     PreambleScanner (chirp)  ->  window that starts at the first token
     -> undo clock drift (np.interp)  -> normalize_rms -> logmel
     -> ASR (ONNX) log-probs -> greedy CTC -> framing.parse_segment (CRC)
+    [-> on failure, with artoo.json asr_stretch: the other reading (the
+        log-mel's frames repeated, for chips shorter than the trained one),
+        the surer one kept (Receiver._choose_reading)]
     [-> on failure: lengths m +- 1 (align.constrained_path) and erasures
         of the least certain symbols, framing.decode_word]
     -> framing.Reassembler -> Message
@@ -370,9 +373,9 @@ class Receiver:
         # token) of the profiles this bundle's ASR reads; a stand-in without
         # the list reads the default profile's.
         self.slot_fpts = profiles.chip_frames(getattr(bundle, "profiles", None))
-        # Stretched reads (artoo.json "asr_stretch"): a detection whose first
-        # window fails plainly is also read from its log-mel with every frame
-        # repeated, and keeps whichever reading the ASR is surer of.
+        # Stretched reads (artoo.json "asr_stretch"): a window that fails is
+        # also read the other way (plain, or from its log-mel with every frame
+        # repeated), and the detection keeps the reading the ASR is surer of.
         self.asr_stretch = int(getattr(bundle, "asr_stretch", 1))
         # ASR input cap (after undoing drift): the model window plus the tail
         self.max_model_samples = self.frame.max_tts_frames * HOP + int(round(self.frame.tail_s * SR))
@@ -1044,7 +1047,8 @@ class Receiver:
         """CTC frames per chip for each of ``slot_fpts``, in a window of
         ``n_real`` receiver samples read as ``frames`` CTC frames: the ASR's
         time stride is the window's mel frames per CTC frame, rounded (4, or
-        2 for a multi-rate receiver); drift was undone before the ASR."""
+        2 for a multi-rate receiver or a stretched read); drift was undone
+        before the ASR."""
         if frames < 4:
             return ()
         stride = max(1, int(round(n_real / (1.0 + drift) / HOP / frames)))
