@@ -40,7 +40,7 @@ GRAPH_IO: dict[str, dict[str, Any]] = {
 }
 
 
-def asr_stretch(manifest: dict[str, Any]) -> int:
+def asr_stretch(manifest: dict[str, Any], where: object = MANIFEST) -> int:
     """``asr_stretch`` of artoo.json: the receiver may also read a window from
     its log-mel with every frame repeated this many times, which makes a chip
     that many times shorter than a trained one look trained (the default
@@ -48,7 +48,7 @@ def asr_stretch(manifest: dict[str, Any]) -> int:
     plain reads only. Raises ModelError for a value that is not 1..4."""
     got = manifest.get("asr_stretch", 1)
     if isinstance(got, bool) or not isinstance(got, int) or not 1 <= got <= 4:
-        raise ModelError(f"{MANIFEST}: asr_stretch must be an integer 1..4, not {got!r}")
+        raise ModelError(f"{where}: asr_stretch must be an integer 1..4, not {got!r}")
     return got
 
 
@@ -114,10 +114,7 @@ def read(path: str | Path) -> dict[str, Any]:
         raise ModelError(f"{path}: the manifest's vocabulary differs from edge_runtime.vocab "
                             f"({VOCAB_SIZE} tokens)")
     check_settings(manifest, path)
-    try:
-        asr_stretch(manifest)
-    except ModelError as e:
-        raise ModelError(f"{path}: {e}".replace(f"{path}: {MANIFEST}: ", f"{path}: ")) from None
+    asr_stretch(manifest, path)
     return manifest
 
 

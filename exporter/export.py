@@ -694,8 +694,10 @@ def export(checkpoint: Path, out: Path, quantize_mode: str = "int8", method: str
            say: Callable[[str], None] = print, asr_stretch: int = 1) -> dict[str, Any]:
     """The whole export; returns the manifest. Raises ExportError.
     ``asr_stretch``: the manifest's ``asr_stretch`` (1: plain reads only)."""
-    if isinstance(asr_stretch, bool) or not isinstance(asr_stretch, int) or not 1 <= asr_stretch <= 4:
-        raise ExportError(f"asr_stretch must be an integer 1..4, not {asr_stretch!r}")
+    try:   # the runtime's own check of the value it will read
+        manifest_format.asr_stretch({"asr_stretch": asr_stretch}, "artoo-export")
+    except manifest_format.ModelError as e:
+        raise ExportError(str(e)) from None
     variant = VARIANTS[quantize_mode]
     method = method or (DEFAULT_INT8 if variant == "int8" else "fp32")
     ck = load_checkpoint(checkpoint)

@@ -1,6 +1,6 @@
 """Stretched reads: a receiver trained on 60 ms chips reads 30 ms ones from
-its log-mel with every frame repeated (artoo.json "asr_stretch",
-Receiver._choose_reading), one reading per detection."""
+its log-mel with every frame repeated (artoo.json "asr_stretch"), and a
+detection keeps the reading the ASR is surer of (Receiver._choose_reading)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -67,7 +67,7 @@ def test_a_bad_stretch_is_refused_at_load(tmp_path):
         ModelBundle.load(str(models_copy(tmp_path, asr_stretch=7)), roles=("asr",))
 
 
-def test_the_exporter_refuses_a_bad_stretch(tmp_path, capsys):
+def test_the_exporter_refuses_a_bad_stretch(tmp_path):
     from exporter import export as ex
 
     with pytest.raises(SystemExit) as e:
