@@ -10,8 +10,8 @@ chips it was trained on: the export says which profiles (``artoo.json``
 (edge_runtime.manifest.decodable_profiles). The default models' receiver
 was trained on 60 ms chips (``normal``, and ``robust``'s copies) and reads
 ``fast`` ones from its log-mel with every frame repeated twice
-(``"asr_stretch": 2``; Receiver._choose_reading picks the reading per
-detection); ``models/multirate`` (20 ms CTC frames, so even the 30 ms chip
+(``"asr_stretch": 2``; Receiver._choose_reading reads a failed window both
+ways and keeps the surer reading); ``models/multirate`` (20 ms CTC frames, so even the 30 ms chip
 gets 1.5 frames a token) reads all three plainly, and fast chips in rooms
 better (docs/profiles.md).
 

@@ -165,13 +165,18 @@ class _Pending:
     attempts: list = field(default_factory=list)   # every window decoded (<= EARLY_ATTEMPTS)
     full_runs: int = 0         # windows given the full schedule so far (<= FINAL_WINDOWS in all)
     # how the ASR reads this detection's windows: each log-mel frame this many
-    # times (1: plainly; Receiver._choose_reading); None until chosen
+    # times (1: plainly; Receiver._choose_reading); None until first chosen
     stretch: int | None = None
     final_read: bool = False   # _final's schedule has run (Receiver._last_reads: once)
     combined: bool = False     # the combined reads have run (once)
     # (word, level, erasures) -> decode_word result: windows of one detection
     # often read the same tokens, and a word is never worth decoding twice
     memo: dict = field(default_factory=dict)
+
+    @property
+    def reading(self) -> int:
+        """The stretch this detection's reads use now (plain until chosen)."""
+        return self.stretch or 1
 
 
 @dataclass
@@ -735,7 +740,7 @@ class Receiver:
         self.stats["decodes"] += 1
         start = p.token_start + shift
         lp, n_real = self._asr(self._slice(start, start + n), p.drift, start, p.noise_mel,
-                               stretch=p.stretch or 1)
+                               stretch=p.reading)
         if lp is None:
             return _Attempt([], [], None, start, n, shift=shift)
         return self._read(p, lp, lp.argmax(axis=1), n_real, n, shift)
@@ -758,7 +763,7 @@ class Receiver:
         window overrule a short first one (the misreadings of one-shot
         choices on 0.6 s windows: docs/profiles.md)."""
         first = p.stretch is None
-        cur = p.stretch = p.stretch or 1
+        cur = p.stretch = p.reading
         if self.asr_stretch <= 1 or len(p.tried) >= framing.EARLY_ATTEMPTS:
             return att
         other = self.asr_stretch if cur == 1 else 1
@@ -909,7 +914,7 @@ class Receiver:
             return None
         start = p.token_start + w.shift
         lp, n_real = self._asr(self._slice(start, start + w.length), p.drift, start, p.noise_mel,
-                               flip_late=True, stretch=p.stretch or 1)
+                               flip_late=True, stretch=p.reading)
         if lp is None:
             return None
         att = self._full_read(p, lp, n_real, w.length, w.shift)
@@ -965,7 +970,7 @@ class Receiver:
         groups = [[c] for c in best] + ([best] if len(best) >= 2 else [])
         for group in groups[: framing.COMBINED_READS]:
             mean = _coherent_mean([c[3] for c in group], cur_audio, lags=[c[1] for c in group])
-            lp, n_real = self._asr(mean, p.drift, a, p.noise_mel, stretch=p.stretch or 1)
+            lp, n_real = self._asr(mean, p.drift, a, p.noise_mel, stretch=p.reading)
             if lp is None:
                 continue
             att = self._full_read(p, lp, n_real, cur.length, cur.shift)

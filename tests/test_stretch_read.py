@@ -3,8 +3,6 @@ its log-mel with every frame repeated (artoo.json "asr_stretch"), and a
 detection keeps the reading the ASR is surer of (Receiver._choose_reading)."""
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -12,10 +10,8 @@ from edge_runtime import Receiver, Transmitter, framing, manifest
 from edge_runtime.inference import ModelBundle, ModelError
 from edge_runtime.seqstate import SeqStore
 
-from helpers import feed_all, models_copy, silence
+from helpers import MODELS, feed_all, models_copy, silence
 
-REPO = Path(__file__).resolve().parents[1]
-MODELS = REPO / "models"
 needs_models = pytest.mark.skipif(not (MODELS / "artoo.json").exists(), reason="models/ not exported")
 TEXTS = ("<STOP> go", "66yx88b7", "turn left 90 then stop")
 
