@@ -8,12 +8,14 @@ time.
 The audio is generated on the fly in 2 s blocks and never held whole: real
 noise (``realdata/noise``, the 12 recordings looped in shuffled order at unit
 power, see ``benchmarks.streams.NoiseLoop``) at a level 10 dB below the mean
-active power of the transmissions, plus the transmissions. Each distinct message
-(a pool of up to 50 from the held-out corpus split) is synthesised once by the
-real Transmitter and reused; the pool is cycled in a seeded order, so a text
-repeats only after the whole pool (>= 10 min in the hour), far outside the
-receiver's 10 s duplicate window. Message k sits at a random place in its own
-slot of (duration / messages) seconds, so the stream is mostly noise alone.
+active power of the transmissions, plus the transmissions. The texts are a pool
+of up to 50 from the held-out corpus split, cycled in a seeded order; one
+sender speaks them all, and message k goes out with sequence number k (the
+real Transmitter, as consecutive ``artoo-tx`` calls would), so the same text
+twice in a row, where two cycles meet, is two messages that the receiver must
+both deliver. A (text, seq mod 16) pair is synthesised once and reused.
+Message k sits at a random place in its own slot of (duration / messages)
+seconds, so the stream is mostly noise alone.
 
 Figures (the issue's acceptance criteria):
 
@@ -42,6 +44,7 @@ if not __package__ and str(REPO) not in sys.path:  # run as a script (python ben
     sys.path.insert(0, str(REPO))
 
 from benchmarks import streams as S  # noqa: E402
+from edge_runtime import framing  # noqa: E402
 
 SR = S.SR
 BLOCK_S = 2.0
@@ -68,17 +71,22 @@ class Placed:
     text: str
 
 
-def schedule(n_msgs: int, seconds: float, pool: list[tuple[str, np.ndarray, int]],
-             rng: np.random.Generator) -> tuple[list[Placed], list[S.Sent]]:
-    """One message per slot, at a random place inside the slot."""
-    slot = seconds / n_msgs
+def text_order(n_msgs: int, pool_size: int, rng: np.random.Generator) -> list[int]:
+    """Pool indices of the n messages: the pool cycled, each cycle shuffled."""
     order: list[int] = []
+    while len(order) < n_msgs:
+        order += [int(i) for i in rng.permutation(pool_size)]
+    return order[:n_msgs]
+
+
+def schedule(n_msgs: int, seconds: float, msgs: list[tuple[str, np.ndarray, int]],
+             rng: np.random.Generator) -> tuple[list[Placed], list[S.Sent]]:
+    """Message k (text, audio, samples to its tokens' end) at a random place
+    inside slot k."""
+    slot = seconds / n_msgs
     placed, sent = [], []
     off = int(round(S.FRAME.lead_s * SR))     # transmission start -> chirp start
-    for k in range(n_msgs):
-        if not order:
-            order = list(rng.permutation(len(pool)))
-        text, wav, end = pool[int(order.pop())]
+    for k, (text, wav, end) in enumerate(msgs[:n_msgs]):
         dur = len(wav) / SR
         lo, hi = k * slot + 0.3, (k + 1) * slot - dur - 0.3
         t = lo if hi <= lo else float(rng.uniform(lo, hi))
@@ -86,6 +94,24 @@ def schedule(n_msgs: int, seconds: float, pool: list[tuple[str, np.ndarray, int]
         placed.append(Placed(start, wav, text))
         sent.append(S.Sent(text, (start + off) / SR, (start + end) / SR))
     return placed, sent
+
+
+def sequenced(tx: Any, texts: list[str], order: list[int]) -> list[tuple[str, np.ndarray, int]]:
+    """One sender's messages in order, message k with sequence number k (or
+    the next one its parity salting takes, as the Transmitter does); the audio
+    of a (text, seq mod 16) pair is synthesised once."""
+    cache: dict[tuple[int, int], tuple[np.ndarray, int, int]] = {}
+    tail = int(round(tx.profile.frame.tail_s * SR))
+    out, seq = [], 0
+    for i in order:
+        key = (i, seq % framing.SEQ_MOD)
+        if key not in cache:
+            wav = tx.synthesize_ids(tx.encode(texts[i]), seq=seq)
+            cache[key] = (wav, len(wav) - tail, tx.last_seq - seq)
+        wav, end, salt = cache[key]
+        out.append((texts[i], wav, end))
+        seq += salt + 1
+    return out
 
 
 def run_soak(bundle: Any, minutes: float = 60.0, n_messages: int = 300, snr_db: float = 10.0,
@@ -100,15 +126,13 @@ def run_soak(bundle: Any, minutes: float = 60.0, n_messages: int = 300, snr_db: 
     tx = Transmitter(bundle=bundle)
     texts = S.test_messages(min(pool_size, n_messages), seed)
     t0 = time.perf_counter()
-    pool = []
-    synth = S.Synth(tx)      # fixed sequence numbers: the audio does not depend on the state file
-    for text in texts:
-        wav, end = synth(text)
-        pool.append((text, wav, end))
+    # Sequence numbers fixed by the message order, not the state file: the
+    # audio does not depend on what else the machine sent before.
+    msgs = sequenced(tx, texts, text_order(n_messages, len(texts), rng))
     synth_s = time.perf_counter() - t0
-    p_sig = float(np.mean([active_power(w) for _, w, _ in pool]))
+    p_sig = float(np.mean([active_power(w) for _, w, _ in msgs]))
     noise_gain = np.float32(np.sqrt(p_sig / 10 ** (snr_db / 10)))
-    placed, sent = schedule(n_messages, seconds, pool, rng)
+    placed, sent = schedule(n_messages, seconds, msgs, rng)
     loop = S.NoiseLoop(rng)
     for rel in loop.files:   # load (and cache) every recording now, so the harness's
         S.load_noise(rel)    # own memory does not grow during the measurement
@@ -155,7 +179,7 @@ def run_soak(bundle: Any, minutes: float = 60.0, n_messages: int = 300, snr_db: 
     wrong_here = sc.wrong_valid + sc.misplaced
     rss_1 = next((v for t, v in rss if t >= 60.0), rss[-1][1])
     res = dict(
-        minutes=minutes, messages=n_messages, snr_db=snr_db, seed=seed, pool=len(pool),
+        minutes=minutes, messages=n_messages, snr_db=snr_db, seed=seed, pool=len(texts),
         stream_s=seconds, synth_s=synth_s, rx_wall_s=rx_wall, rtf=rx_wall / seconds,
         received=sc.em, received_rate=sc.em_rate, wrong_valid=wrong_here,
         duplicates=sc.duplicates, invalid=sc.invalid, noise_valid=len(noise_valid),

@@ -31,6 +31,26 @@ def _check(res: dict, received: float = 0.99) -> None:
     assert res["stats"]["late"] == 0, report
 
 
+def test_soak_repeats_a_text_as_a_new_message():
+    """Where two cycles of the pool meet, a text can follow itself; it goes out
+    with the next sequence number, and the receiver delivers both (the hour on
+    seed 8 used to replay the first copy's audio, which is a retransmission)."""
+    import numpy as np
+
+    from benchmarks.streams import load_bundle
+    from edge_runtime import Receiver, Transmitter
+
+    bundle = load_bundle()
+    msgs = soak.sequenced(Transmitter(bundle=bundle), ["<STOP> now", "<GO>"], [0, 0, 1])
+    assert [m[0] for m in msgs] == ["<STOP> now", "<STOP> now", "<GO>"]
+    assert not np.array_equal(msgs[0][1], msgs[1][1])
+    gap = np.zeros(16000, np.float32)
+    rx = Receiver(bundle=bundle)
+    got = rx.feed(np.concatenate([gap, msgs[0][1], gap, msgs[1][1], gap])) + rx.flush()
+    assert [(m.text, m.valid) for m in got] == [("<STOP> now", True)] * 2
+    assert got[0].seq != got[1].seq
+
+
 def test_soak_5_minutes():
     from benchmarks.streams import load_bundle
 
