@@ -126,3 +126,63 @@ def test_the_stretched_read_is_one_of_the_early_attempts(stretched, monkeypatch)
     assert len(greedy) == 2
     # chosen once: the first window plainly, then stretched, and every read after it
     assert reads[:2] == [1, 2] and len(reads) > 2 and set(reads[2:]) == {2}
+
+
+class _Corrupting(_Plain):
+    """The bundle as ``inner`` (stretched reads kept), with the tokens at
+    ``flips`` (indices into the window's greedy non-blank runs, SOS first)
+    read as another speakable symbol, whichever reading the window has."""
+
+    def __init__(self, inner: ModelBundle, flips: set[int]) -> None:
+        super().__init__(inner)
+        self.flips = flips
+
+    @property
+    def asr_stretch(self) -> int:
+        return self._inner.asr_stretch
+
+    def asr_logits(self, mel: np.ndarray) -> np.ndarray:
+        from edge_runtime import vocab
+
+        out = np.array(self._inner.asr_logits(mel), np.float32)
+        best = out.argmax(-1)
+        run = -1
+        for t in range(len(best)):
+            if best[t] != vocab.BLANK and (t == 0 or best[t] != best[t - 1]):
+                run += 1
+            if best[t] != vocab.BLANK and run in self.flips:
+                wrong = next(s for s in framing.SPEAKABLE if s != best[t])
+                out[t] = out[t].min()
+                out[t, wrong] = out[t].max() + 10.0
+        return out
+
+
+@needs_models
+def test_an_expected_ack_spoken_fast_is_matched_on_the_stretched_reading(stretched):
+    """A robot waiting for a fast ACK hears it through more errors than the
+    FEC repairs: the match (edge_runtime.expect) runs on the reading the
+    window chose, with that reading's CTC frame length."""
+    from edge_runtime import expect
+
+    exp = expect.expected_ack(5, sender=3, dest=1, level=1, profile="fast")
+    checks = np.flatnonzero(exp.checks)
+    # two errors, one in the checks: beyond level 1's repair (1 error), within
+    # the match's tolerance (5 of the 6 check symbols)
+    bundle = _Corrupting(stretched, {2, int(checks[0])})
+    tx = Transmitter(bundle=stretched, sender=3, profile="fast", seq_store=SeqStore(persist=False))
+    assert tx.fec == 1
+    wav = np.concatenate([silence(0.5), tx.synthesize_ids(framing.ack_payload(5), to=1, seq=0), silence(1.5)])
+
+    def heard(expected):
+        rx = Receiver(bundle=bundle, my_id=1)
+        if expected is not None:
+            rx.expect("ack", expected)
+        return [m for m in feed_all(rx, wav) if m.valid and m.ack is not None], rx
+
+    plain, rx = heard(None)
+    assert plain == [] and rx.stats["detections"] == 1 and rx.stats["stretched"] == 1
+    got, rx = heard(exp)
+    assert [(m.sender, m.dest, m.ack) for m in got] == [(3, 1, 5)]
+    assert rx.stats["matched"] == 1 and rx.stats["stretched"] == 1
+    wrong, _ = heard(expect.expected_ack(6, sender=3, dest=1, level=1, profile="fast"))
+    assert wrong == []
