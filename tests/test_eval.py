@@ -15,6 +15,7 @@ from edge_runtime import vocab  # noqa: E402
 from exporter import channel as ch  # noqa: E402
 from exporter.eval import channels, cli, conditions, messages, registry  # noqa: E402
 from exporter.eval.table import Row, Table, cell_number  # noqa: E402
+from helpers import MODELS  # noqa: E402
 
 
 def _random_checkpoint(path, seed):
@@ -73,6 +74,11 @@ def test_outputs_exist(tiny_run):
                   "Artoo untrained", "PS + detached ASR", "GGWave (normal)", "GGWave (fast)", "GGWave (fastest)",
                   "Whisper-tiny"):
         assert label in md, label
+    # the real link at each profile the models decode (a checkpoint: normal and robust)
+    assert "Artoo co-trained, robust profile (real link)" in md
+    assert raw["results"]["e1"]["artoo_robust_rx"]["clean"]["n"] == 2
+    assert raw["results"]["e3"]["artoo_robust_rx"]
+    assert "do not decode the fast profile" in raw["meta"]["not_available"]["artoo_fast_rx"]
     assert "_paper: Artoo Co-trained_" in md
     assert "active-signal power over noise power" in md
     assert "gTTS" in md and "espeak-ng" in md
@@ -175,3 +181,27 @@ def test_num_parses_cells():
     assert cell_number("72%") == 72.0 and cell_number("12.5 ms") == 12.5 and cell_number("2.10 M") == 2.1
     assert cell_number("n/a") is None and cell_number("---") is None and cell_number("n/r") is None
     assert re.match(r"^\d", "0 (no model)") and cell_number("0 (no model)") == 0.0
+
+
+@pytest.mark.skipif(not (MODELS / "artoo.json").exists(), reason="models/ not exported")
+def test_real_link_rows_follow_the_profiles_the_models_decode():
+    """The shipped models decode fast (stretched reads): every profile gets a
+    real-link row, whose air time is the Transmitter's whole transmission and
+    whose clean reception is the message."""
+    from edge_runtime.inference import ModelBundle
+    from edge_runtime.transmitter import Transmitter
+    from exporter.eval import loading
+
+    b = ModelBundle.load(str(MODELS))
+    systems, missing = {}, {}
+    loading._add_real_links(b, systems, missing)
+    assert list(systems) == list(registry.REAL_LINK_ROWS) and not missing
+    ids = vocab.encode("<STOP> go")
+    for key in ("artoo_fast_rx", "artoo_robust_rx"):
+        s = systems[key]
+        tx = s.transmit(ids)
+        whole = Transmitter(bundle=b, profile=s.profile).synthesize_ids(ids, seq=0)
+        assert len(tx.items) == 1 and tx.seconds == pytest.approx(len(whole) / 16000, abs=1e-3)
+        hyp, got, extra = s.receive(tx, conditions.snr_cond(None), lambda k: np.random.default_rng(k), 0)
+        assert got and extra["valid"] and hyp == ids
+    assert systems["artoo_fast_rx"].transmit(ids).seconds < 0.6 * systems["artoo_tts_wav_rx"].transmit(ids).seconds

@@ -143,6 +143,30 @@ class ReceiverSystem(ArtooSystem):
         return [], False, {"crc": 0.0, "valid": False}
 
 
+class ProfileReceiverSystem(ReceiverSystem):
+    """The real link at a speaking-rate profile: the edge runtime's
+    Transmitter (its chips, FEC level, lead and tail, and robust's copies)
+    and Receiver. One item per segment, its copies included; the air time is
+    the whole transmission, the gaps between segments included."""
+
+    def __init__(self, key: str, bundle: Any, profile: str):
+        super().__init__(key, bundle)
+        from edge_runtime.seqstate import SeqStore
+        from edge_runtime.transmitter import Transmitter
+
+        self.profile = profile
+        self.tx = Transmitter(bundle=bundle, profile=profile, seq_store=SeqStore(persist=False))
+
+    def transmit(self, ids: list[int]) -> Tx:
+        from edge_runtime.transmitter import SEGMENT_GAP_S
+
+        t0 = time.perf_counter()
+        segs = self.tx.segments(ids, seq=_msg_id(ids) % framing.SEQ_MOD)
+        items = [(list(s), self.tx.segments_audio([s])) for s in segs]
+        seconds = (sum(len(a) for _, a in items) / SR) + SEGMENT_GAP_S * (len(items) - 1)
+        return Tx(items, seconds, time.perf_counter() - t0, vocab.decode(ids))
+
+
 def _one_shot(link: Any, text: str) -> Tx:
     """A peer's whole transmission as one item, with its encode time."""
     t0 = time.perf_counter()

@@ -17,6 +17,11 @@ power in the 16 kHz stream, :func:`exporter.channel.add_noise`):
   three paths. TTS_MEL has no waveform: the noise's mel power is added to the
   TTS mel power, log1p(expm1(M) + P_noise), at the same SNR definition
   measured on mel power (:func:`exporter.eval.channels.mel_channel`).
+* ``artoo_tts_wav_rx`` / ``artoo_fast_rx`` / ``artoo_robust_rx``: the real
+  link, chirp to Receiver (edge_runtime), at each speaking-rate profile the
+  models decode (artoo.json "profiles", stretched reads included); fast and
+  robust speak through the runtime's Transmitter (their chips, FEC level and
+  copies). They come with ``artoo_tts_wav``, in experiments 1, 3 and 8.
 * ``artoo_untrained``: the same architecture with random weights (TTS_WAV).
 * ``ps_detached``: the procedural synthesizer + the ASR trained on PS alone
   (--detached; ``detached_tts_mel`` / ``detached_tts_wav`` are its TTS, used

@@ -9,9 +9,9 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from .adapters import ArtooSystem, GGWaveSystem, ReceiverSystem, WhisperSystem
+from .adapters import ArtooSystem, GGWaveSystem, ProfileReceiverSystem, ReceiverSystem, WhisperSystem
 from .paths import REPO, shown_path
-from .registry import GROUPS
+from .registry import GROUPS, REAL_LINK_ROWS
 
 COTRAINED_PATHS = (("artoo_tts_mel", "tts_mel"), ("artoo_tts_wav", "tts_wav"), ("artoo_ps_wav", "ps_wav"))
 DETACHED_KEYS = ("ps_detached", "detached_tts_mel", "detached_tts_wav")
@@ -61,13 +61,25 @@ def _add_cotrained(a, wanted, systems, missing, info) -> None:
             if key in wanted:
                 systems[key] = ArtooSystem(key, b, path)
         if "artoo_tts_wav" in wanted:
-            try:
-                systems["artoo_tts_wav_rx"] = ReceiverSystem("artoo_tts_wav_rx", b)
-            except Exception as e:
-                missing["artoo_tts_wav_rx"] = f"edge_runtime.receiver unavailable ({type(e).__name__}: {e})"
+            _add_real_links(b, systems, missing)
     except Exception as e:
-        for key in ("artoo_tts_mel", "artoo_tts_wav", "artoo_ps_wav", "artoo_tts_wav_rx"):
+        for key in ("artoo_tts_mel", "artoo_tts_wav", "artoo_ps_wav", *REAL_LINK_ROWS):
             missing[key] = str(e)
+
+
+def _add_real_links(b: Any, systems: dict, missing: dict) -> None:
+    """The real-link rows: normal always, the other profiles where the bundle
+    decodes them (artoo.json "profiles" and "asr_stretch")."""
+    decodes = tuple(getattr(b, "profiles", None) or ("normal", "robust"))
+    for key, profile in REAL_LINK_ROWS.items():
+        if profile not in decodes:
+            missing[key] = f"the models do not decode the {profile} profile (artoo.json profiles: {', '.join(decodes)})"
+            continue
+        try:
+            systems[key] = (ReceiverSystem(key, b) if profile == "normal"
+                            else ProfileReceiverSystem(key, b, profile))
+        except Exception as e:
+            missing[key] = f"edge_runtime receiver unavailable ({type(e).__name__}: {e})"
 
 
 def _add_untrained(a, systems, missing) -> None:

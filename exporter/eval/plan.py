@@ -10,7 +10,7 @@ from edge_runtime import vocab
 from . import realdata
 from .conditions import E1_CONDS, E2_CONDS, E3_COND, E6_BASE, Cond, room_conds, snr_cond
 from .messages import length_message, message_set
-from .registry import ALL_SYSTEMS, GGWAVE_MAX_CHARS, MAIN_ROWS
+from .registry import ALL_SYSTEMS, GGWAVE_MAX_CHARS, MAIN_ROWS, REAL_LINK_ROWS
 
 EXPERIMENTS = (1, 2, 3, 4, 5, 6, 7, 8)
 
@@ -75,8 +75,9 @@ def plan(a: argparse.Namespace, systems: dict, counts: dict, exps: set[int], len
         return key == "whisper_tiny" and a.quick and a.n is None and e in QUICK_WHISPER and cell not in QUICK_WHISPER[e]
 
     main = [k for k in MAIN_ROWS if k in systems]
+    links = [k for k in REAL_LINK_ROWS if k in systems]
     if 1 in exps or 8 in exps:
-        for key in main:
+        for key in main + links:
             for c in E1_CONDS:
                 if not whisper_skip(key, "e1", c.name):
                     jobs.append(Job("e1", key, c, A[: n_of(key, "e1")]))
@@ -88,7 +89,7 @@ def plan(a: argparse.Namespace, systems: dict, counts: dict, exps: set[int], len
                 if not whisper_skip(key, "e2", c.name):
                     jobs.append(Job("e2", key, c, A[: n_of(key, "e2")]))
     if 3 in exps or 7 in exps:
-        for key in main + (["artoo_tts_wav_rx"] if "artoo_tts_wav_rx" in systems else []):
+        for key in main + links:
             jobs.append(Job("e3", key, E3_COND, A[: n_of(key, "e3")]))
     if 4 in exps:
         for key in main:

@@ -23,6 +23,7 @@ STYLE = {
     "artoo_untrained": ("C7", "-", "P"), "ps_detached": ("C8", "-", "^"),
     "ggwave_normal": ("C3", "-", "D"), "ggwave_fast": ("C1", "-", "D"), "ggwave_fastest": ("C5", "-", "D"),
     "whisper_tiny": ("C2", "-", "v"),
+    "artoo_tts_wav_rx": ("C9", "-", "*"), "artoo_fast_rx": ("C4", "-", "*"), "artoo_robust_rx": ("C6", "-", "*"),
 }
 
 

@@ -19,10 +19,17 @@ SYSTEMS: dict[str, tuple[str, str, str]] = {
 # Rows that are not --systems choices: they come with a main system.
 EXTRA_SYSTEMS: dict[str, tuple[str, str, str]] = {
     "artoo_tts_wav_rx": ("Artoo co-trained (TTS_WAV, real link)", "ours", "artoo"),
+    "artoo_fast_rx": ("Artoo co-trained, fast profile (real link)", "ours", "artoo"),
+    "artoo_robust_rx": ("Artoo co-trained, robust profile (real link)", "ours", "artoo"),
     "detached_tts_mel": ("TTS_MEL + detached", "ablation", "artoo"),
     "detached_tts_wav": ("TTS_WAV + detached", "ablation", "artoo"),
 }
 ALL_SYSTEMS = {**SYSTEMS, **EXTRA_SYSTEMS}
+# The real-link rows (they come with artoo_tts_wav), in table order, and the
+# speaking-rate profile (edge_runtime.profiles) each one's transmitter uses:
+# the normal row frames as the oracle rows do; the others speak through the
+# real Transmitter, where the bundle decodes their profile.
+REAL_LINK_ROWS: dict[str, str] = {"artoo_tts_wav_rx": "normal", "artoo_fast_rx": "fast", "artoo_robust_rx": "robust"}
 
 MAIN_ROWS = list(SYSTEMS)
 GROUPS = {

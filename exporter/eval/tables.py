@@ -7,7 +7,7 @@ from typing import Any, Callable
 
 from .conditions import E1_CONDS, E2_CONDS, E3_COND, E6_BASE, room_conds
 from .paper import LENGTHS, PAPER
-from .registry import ALL_SYSTEMS, GGWAVE_MAX_CHARS, GROUPS, MAIN_ROWS
+from .registry import ALL_SYSTEMS, GGWAVE_MAX_CHARS, GROUPS, MAIN_ROWS, REAL_LINK_ROWS
 from .table import DASH, NA, NR, Row, Table, cell_number
 
 TableBuilder = Callable[[dict, dict], "Table | None"]  # (results, meta) -> table
@@ -109,10 +109,14 @@ def _drop_table(results: dict, exp: str, cols: list[str], labels: list[str], met
     return Table(exp + "_drops", title, "System", labels, [None] * len(cols), rows)
 
 
-def _with_real_link(keys: list[str]) -> list[str]:
-    """The main rows with the real-link row right after TTS_WAV."""
+def _with_real_link(keys: list[str], results: dict | None = None, exp: str = "") -> list[str]:
+    """The main rows with the real-link rows right after TTS_WAV: the normal
+    one always, a profile's where ``results[exp]`` has it."""
     keys = list(keys)
-    keys.insert(keys.index("artoo_tts_wav") + 1, "artoo_tts_wav_rx")
+    links = [k for k in REAL_LINK_ROWS
+             if k == "artoo_tts_wav_rx" or (results is not None and k in results.get(exp, {}))]
+    at = keys.index("artoo_tts_wav") + 1
+    keys[at:at] = links
     return keys
 
 
@@ -124,12 +128,16 @@ E1_LABELS = ["−10", "−5", "0", "5", "10", "clean"]
 def noise_table(results: dict, meta: dict) -> Table:
     cols = [c.name for c in E1_CONDS]
     labels = list(E1_LABELS)
-    rows = _system_rows(results, "e1", cols, "cer", meta, paper=PAPER["e1"])
+    keys = [k for k in _with_real_link(MAIN_ROWS, results, "e1") if k in MAIN_ROWS or k in results.get("e1", {})]
+    rows = _system_rows(results, "e1", cols, "cer", meta, keys=keys, paper=PAPER["e1"])
     better = ["low"] * len(cols)
     _add_n(rows, results, "e1", cols, labels, better)
     t = Table("e1", "Table 1 (paper Table V, tab:noise): CER (%) at varying SNR, mixed noise (white + pink + brown).",
               "SNR (dB)", labels, better, rows)
     t.notes.append("GGWave: a silent drop (no output) counts as 100% CER for that message (the paper's dagger).")
+    t.notes.append("The real-link rows (one per speaking-rate profile the models decode) send through the edge runtime's "
+                   "Transmitter or framing and decode through its Receiver; a message the receiver does not deliver "
+                   "counts as 100% CER.")
     return t
 
 
@@ -164,7 +172,7 @@ E3_METRICS = (("cer", 1, "%"), ("wer", 1, "%"), ("em", 0, "%"), ("latency_ms", 1
 @_table("e3", needs="e3")
 def end_to_end_table(results: dict, meta: dict) -> Table:
     rows = []
-    for key in _with_real_link(MAIN_ROWS):
+    for key in _with_real_link(MAIN_ROWS, results, "e3"):
         label, role, _ = ALL_SYSTEMS[key]
         r = Row(label, role, key)
         for metric, nd, unit in E3_METRICS:
@@ -189,7 +197,7 @@ def end_to_end_table(results: dict, meta: dict) -> Table:
 @_table("e3_detail", needs="e3")
 def end_to_end_detail_table(results: dict, meta: dict) -> Table | None:
     rows = []
-    for key in _with_real_link(MAIN_ROWS):
+    for key in _with_real_link(MAIN_ROWS, results, "e3"):
         c = results.get("e3", {}).get(key, {}).get(E3_COND.name)
         if key in meta["not_available"] or not c or not c.get("n"):
             continue
@@ -342,8 +350,10 @@ def rate_table(results: dict, meta: dict) -> Table | None:
     if 8 not in meta["experiments"]:
         return None
     rows = []
-    for key in MAIN_ROWS:
+    for key in _with_real_link(MAIN_ROWS, results, "e1"):
         label, role, _ = ALL_SYSTEMS[key]
+        if key not in MAIN_ROWS and key not in results["e1"]:
+            continue
         if key in meta["not_available"]:
             rows.append(Row(label, role, key, [None] * 3, [NA] * 3))
             continue
