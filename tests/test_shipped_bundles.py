@@ -1,11 +1,12 @@
 """The shipped bundles.
 
-``models/`` (the default: the original co-trained TTS and the stride-4
-receiver fine-tuned for loud places and rooms, docs/voiced_finetune.md) and
-``models/multirate`` (the TTS re-co-trained for fast chips in rooms, and a
-receiver with 20 ms CTC frames fine-tuned on it, docs/profiles.md) speak
-different audio. A fleet should run one of them, but each receiver still
-reads the other's transmitter, so robots updated one at a time keep talking."""
+Since 2026-12-25 (docs/profiles.md, first section) ``models/`` and
+``models/multirate`` share one transmitter, the TTS re-co-trained for fast
+chips in rooms, and differ in their receivers: the default's is stride 4
+(40 ms CTC frames, fast chips read stretched), fine-tuned on that TTS;
+multirate's has 20 ms CTC frames. A fleet should run one of them, but each
+receiver reads the other's transmitter, so robots updated one at a time keep
+talking."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -38,7 +39,11 @@ def test_two_transmitters_two_receivers(bundles):
     assert default.asr_stretch == 2 and multirate.asr_stretch == 1
     tokens = [2, *np.random.default_rng(4).integers(6, 128, size=30).tolist(), 3]
     a, b = default.tts_mel(tokens), multirate.tts_mel(tokens)
-    assert a.shape != b.shape or not np.allclose(a, b, atol=1e-3)                  # another transmitter
+    assert a.shape == b.shape and np.allclose(a, b, atol=1e-5)                     # one transmitter
+    strides = [m.manifest["models"]["asr"]["time_stride"] for m in bundles]
+    assert strides == [4, 2]                                                        # two receivers
+    mel = np.random.default_rng(5).standard_normal((120, 40)).astype(np.float32)
+    assert default.asr_logits(mel).shape[0] == 30 and multirate.asr_logits(mel).shape[0] == 60
 
 
 def _repeated_commands(tx_bundle: ModelBundle, rx_bundle: ModelBundle, tmp_path: Path) -> list[tuple[str, int]]:
