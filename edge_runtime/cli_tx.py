@@ -32,8 +32,8 @@ FEC 2; robust speaks each segment three times at normal's chip (a third of
 the rate; receivers average the copies, for -10 dB noise and long echoes).
 --fec overrides the profile's level. Receivers are told nothing, but their
 models must decode the profile's chip: the default models decode all three
-(fast chips by stretched reads), as does models/multirate, which reads fast
-chips in rooms better and costs more to receive; a profile the models cannot
+(fast chips by stretched reads), as does models/multirate, which reads them
+plainly at 1.4-1.5x the receive cost; a profile the models cannot
 decode is refused (exit 2).
 
 Text rule: `<CMD>` tokens (e.g. <STOP>, <LEFT>) are matched case-insensitively,

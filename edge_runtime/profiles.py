@@ -12,8 +12,8 @@ was trained on 60 ms chips (``normal``, and ``robust``'s copies) and reads
 ``fast`` ones from its log-mel with every frame repeated twice
 (``"asr_stretch": 2``; Receiver._choose_reading reads a failed window both
 ways and keeps the surer reading); ``models/multirate`` (20 ms CTC frames, so even the 30 ms chip
-gets 1.5 frames a token) reads all three plainly, and fast chips in rooms
-better (docs/profiles.md).
+gets 1.5 frames a token) reads all three plainly, at 1.4-1.5x the receive
+cost; both speak one co-trained transmitter (docs/profiles.md).
 
 =======  =====  ===========  ======  ======  ================================================
 profile  chip   length_scale  --fec  copies  for
