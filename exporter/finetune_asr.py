@@ -79,10 +79,11 @@ def fitting_fpt(n_tokens: int, fpt: int) -> int:
 
 
 def token_audio_cache(tts: TTS, payloads: list[list[int]], seed: int, progress: bool = True,
-                      fpts: Sequence[int] = (AUDIO.frames_per_token,)) -> list[tuple[list[int], np.ndarray]]:
-    """(framed tokens, transmitter audio) for each payload, deployment path.
-    Each item is spoken at one of ``fpts`` frames per token (drawn uniformly;
-    the speaking-rate profiles' range), lowered where it would overflow the window."""
+                      fpts: Sequence[int] = (AUDIO.frames_per_token,)) -> list[tuple[list[int], np.ndarray, int]]:
+    """(framed tokens, transmitter audio, frames per token) for each payload,
+    deployment path. Each item is spoken at one of ``fpts`` frames per token
+    (drawn uniformly; the speaking-rate profiles' range), lowered where it
+    would overflow the window."""
     rng = np.random.default_rng([seed, 77])
     out = []
     t0 = time.time()
@@ -94,7 +95,7 @@ def token_audio_cache(tts: TTS, payloads: list[list[int]], seed: int, progress: 
             # profile's length_scale (TTS.predict_durations), not teacher ones
             scale = fpt / AUDIO.frames_per_token
             mel = tts(torch.tensor([seq], dtype=torch.long), length_scale=scale)[0][0].numpy()
-            out.append((seq, ch.peak_normalize(vocode(mel))))
+            out.append((seq, ch.peak_normalize(vocode(mel)), fpt))
             if progress and (i + 1) % 200 == 0:
                 print(f"\r[cache] {i + 1}/{len(payloads)} ({time.time() - t0:.0f}s)", end="", file=sys.stderr, flush=True)
     if progress:
@@ -120,6 +121,16 @@ def doubled_payloads(n: int, seed: int) -> list[list[int]]:
         syms = rng.choice(ids, size=int(rng.integers(3, 13)))
         out.append([int(t) for t in syms for _ in range(int(rng.choice([2, 2, 3])))][:40])
     return out
+
+
+def read_as_receiver(mel: np.ndarray, fpt: int, stretch: int) -> np.ndarray:
+    """The log-mel the receiver's ASR reads for an item spoken at ``fpt``:
+    with ``stretch`` k > 1 (artoo.json ``asr_stretch``), a chip of at most
+    1/k of the shipped one is read with every frame repeated k times, as
+    Receiver._asr does once its stretched reading wins; other items as heard."""
+    if stretch > 1 and fpt * stretch <= AUDIO.frames_per_token:
+        return np.repeat(mel, stretch, axis=0)
+    return mel
 
 
 def draw_channel(rng: np.random.Generator, kind: str, rooms: list[np.ndarray] | None = None) -> ch.ChannelParams:
@@ -152,8 +163,9 @@ class Batches(torch.utils.data.IterableDataset):
     def __init__(self, cache: list, batch: int, seed: int, p_harsh: float,
                  p_room: float = 0.0, rooms: list[np.ndarray] | None = None, p_busy: float = 0.0,
                  p_loud: float = 0.0, p_mic: float = 0.0, p_low: float = 0.0, p_far: float = 0.0,
-                 p_voiced: float = 0.0):
+                 p_voiced: float = 0.0, stretch: int = 1):
         self.cache, self.batch, self.seed, self.p_harsh = cache, batch, seed, p_harsh
+        self.stretch = stretch
         self.p_room, self.rooms, self.p_busy, self.p_loud = p_room, rooms or [], p_busy, p_loud
         self.p_mic, self.p_low, self.p_far, self.p_voiced = p_mic, p_low, p_far, p_voiced
 
@@ -174,14 +186,14 @@ class Batches(torch.utils.data.IterableDataset):
             pick = rng.integers(0, len(self.cache), size=self.batch)
             mels, toks = [], []
             for i in pick:
-                seq, wav = self.cache[int(i)]
+                seq, wav, fpt = self.cache[int(i)]
                 u = rng.random()
                 kind = self.channel_kind(u)
                 params = draw_channel(rng, kind, self.rooms)
                 # no extra draw without --p-mic: the old runs' draws are unchanged
                 if self.p_mic and rng.random() < self.p_mic:
                     ch.random_mic(rng, params)
-                mels.append(receive_window(wav, params, rng))
+                mels.append(read_as_receiver(receive_window(wav, params, rng), fpt, self.stretch))
                 toks.append(np.array(seq, np.int64))
             mel, mel_len = pad_stack(mels)
             tok, tok_len = pad_stack(toks, vocab.PAD)
@@ -197,7 +209,7 @@ OPTIONAL_VAL_SETS = {"busy": "p_busy", "loud": "p_loud", "mic": "p_mic", "low": 
 def validation_set(cache: list, random_cache: list, doubled_cache: list, seed: int = 11,
                    rate_caches: dict | None = None,
                    rooms: list[np.ndarray] | None = None,
-                   extra: Sequence[str] = ()) -> dict[str, list[tuple[list[int], np.ndarray]]]:
+                   extra: Sequence[str] = (), stretch: int = 1) -> dict[str, list[tuple[list[int], np.ndarray]]]:
     """Fixed channel draws: the same mels every validation. "random_ids" is the
     co-training channel on uniformly random payloads, "doubled" on
     doubled_payloads; ``rate_caches`` adds the
@@ -207,7 +219,8 @@ def validation_set(cache: list, random_cache: list, doubled_cache: list, seed: i
     kinds: "busy" sample_busy_channel, "loud" the same with channel.LOUD_NOISE,
     "mic" the room channel through channel.random_mic, "low"
     sample_low_channel, "far" sample_far_channel, "voiced"
-    sample_voiced_channel), in OPTIONAL_VAL_SETS' order."""
+    sample_voiced_channel), in OPTIONAL_VAL_SETS' order; ``stretch`` reads
+    short chips as the receiver does (read_as_receiver)."""
     unknown = set(extra) - set(OPTIONAL_VAL_SETS)
     if unknown:
         raise ValueError(f"unknown validation sets: {sorted(unknown)}")
@@ -216,11 +229,13 @@ def validation_set(cache: list, random_cache: list, doubled_cache: list, seed: i
                  + tuple(k for k in OPTIONAL_VAL_SETS if k in extra)):
         rng = validation_rng(seed, kind)
         items = {"random_ids": random_cache, "doubled": doubled_cache}.get(kind, cache)
-        out[kind] = [(seq, receive_window(wav, draw_channel(rng, kind, rooms), rng)) for seq, wav in items]
+        out[kind] = [(seq, read_as_receiver(receive_window(wav, draw_channel(rng, kind, rooms), rng), fpt, stretch))
+                     for seq, wav, fpt in items]
     for name, items in (rate_caches or {}).items():
         rng = validation_rng(seed, name)
         kind = RATE_CHANNELS[name][1]
-        out[name] = [(seq, receive_window(wav, draw_channel(rng, kind, rooms), rng)) for seq, wav in items]
+        out[name] = [(seq, read_as_receiver(receive_window(wav, draw_channel(rng, kind, rooms), rng), fpt, stretch))
+                     for seq, wav, fpt in items]
     return out
 
 
@@ -288,6 +303,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated frames per token the training audio is spoken at "
                         "(speaking-rate profiles), e.g. 3,4,5,6,7,8,9; with more than one, the "
                         "fast/slow validation sets are added")
+    p.add_argument("--read-stretch", type=int, choices=(1, 2, 3, 4), default=1, metavar="K",
+                   help="train and validate items spoken at 1/K of the shipped chip or shorter "
+                        "(--fpt 3 with K 2) on their log-mel with every frame repeated K times, the "
+                        "way a bundle exported with --asr-stretch K reads them; 1 (default) = as heard")
     p.add_argument("--doubled-frac", type=float, default=0.0,
                    help="fraction of the cached messages whose every symbol is repeated 2-3 "
                         "times (doubled_payloads); needed once CTC frames are shorter than a chip")
@@ -452,7 +471,7 @@ def resume(a: argparse.Namespace, run: FineTune, st: dict) -> None:
 
 # ----------------------------------------------------------------------------- data
 def training_cache(a: argparse.Namespace, tts: TTS, corpus: dict,
-                   fpts: list[int]) -> list[tuple[list[int], np.ndarray]]:
+                   fpts: list[int]) -> list[tuple[list[int], np.ndarray, int]]:
     """The --cache training messages (corpus, then --random-frac random and
     --doubled-frac doubled payloads) spoken once through the deployment path."""
     n_random = int(round(a.cache * a.random_frac))
@@ -495,14 +514,15 @@ def build_validation(a: argparse.Namespace, tts: TTS, corpus: dict, fpts: list[i
                           token_audio_cache(tts, random_payloads(a.val_size, seed + 1000), seed + 2, False),
                           token_audio_cache(tts, doubled_payloads(a.val_size, seed + 1000), seed + 5, False),
                           rate_caches=rates, rooms=val_rooms,
-                          extra=[k for k, arg in OPTIONAL_VAL_SETS.items() if getattr(a, arg) > 0])
+                          extra=[k for k, arg in OPTIONAL_VAL_SETS.items() if getattr(a, arg) > 0],
+                          stretch=a.read_stretch)
 
 
 def batch_stream(a: argparse.Namespace, cache: list, rooms: list[np.ndarray] | None, step: int) -> Iterator:
     """Endless training batches, inline (--workers 0) or from worker processes;
     seeded from seed + step, so a resumed run draws fresh ones."""
     data = Batches(cache, a.batch_size, a.seed + step, a.p_harsh, a.p_room, rooms, a.p_busy, a.p_loud,
-                   a.p_mic, a.p_low, a.p_far, a.p_voiced)
+                   a.p_mic, a.p_low, a.p_far, a.p_voiced, a.read_stretch)
     return iter(torch.utils.data.DataLoader(data, batch_size=None, num_workers=a.workers,
                                             persistent_workers=a.workers > 0) if a.workers else data)
 

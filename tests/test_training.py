@@ -177,6 +177,34 @@ def test_finetune_asr_across_rates_and_strides(tmp_path):
     assert {"fast", "fast_room", "room"} <= set(val) and "slow" not in val
 
 
+def test_read_stretch_reads_fast_chips_as_the_stretching_receiver_does(tmp_path):
+    """--read-stretch 2 feeds a fast (--fpt 3) item to the stride-4 ASR with
+    every log-mel frame twice, as Receiver._asr does for a bundle exported
+    with --asr-stretch 2; normal chips stay as heard. The shipped receiver
+    reads its fast validation set far better so than as heard (step 0)."""
+    import numpy as np
+    from exporter.finetune_asr import Batches, main, read_as_receiver
+
+    mel = np.arange(12, dtype=np.float32).reshape(6, 2)
+    assert np.array_equal(read_as_receiver(mel, 3, 2), np.repeat(mel, 2, axis=0))
+    for fpt, k in ((6, 2), (4, 2), (3, 1), (2, 4)):
+        assert read_as_receiver(mel, fpt, k) is mel
+    wav = np.random.default_rng(0).standard_normal(3 * 1600).astype(np.float32) * 0.1
+    for fpt, k, even in ((3, 2, True), (6, 2, False)):
+        lens = next(iter(Batches([([2, 7, 3], wav, fpt)] * 4, 4, 0, p_harsh=0.0, stretch=k)))[1]
+        assert all(int(n) % 2 == 0 for n in lens) or not even
+        assert all(int(n) >= (2 if even else 1) * len(wav) // 160 for n in lens)
+    fast = {}
+    for k in ("1", "2"):
+        out = tmp_path / k
+        assert main(one_step_finetune(out, "--fpt", "3,6", "--val-size", "6", "--read-stretch", k)) == 0
+        fast[k] = metrics(out)[0]["val"]["fast"]
+    assert fast["2"] < 10.0 < fast["1"], fast
+    with pytest.raises(SystemExit) as bad:
+        main(one_step_finetune(tmp_path / "bad", "--read-stretch", "5"))
+    assert bad.value.code == 2
+
+
 def test_room_channel_uses_its_bank(tmp_path):
     """The room channel draws image-source responses from a bank computed
     once (shoebox_bank), passes the small-speaker band, and reaches -10 dB;
