@@ -109,12 +109,14 @@ def _drop_table(results: dict, exp: str, cols: list[str], labels: list[str], met
     return Table(exp + "_drops", title, "System", labels, [None] * len(cols), rows)
 
 
-def _with_real_link(keys: list[str], results: dict | None = None, exp: str = "") -> list[str]:
+def _with_real_link(keys: list[str], results: dict | None = None, exp: str = "",
+                    measured_only: bool = False) -> list[str]:
     """The main rows with the real-link rows right after TTS_WAV: the normal
-    one always, a profile's where ``results[exp]`` has it."""
+    one always (with ``measured_only``, only where ``results[exp]`` has it,
+    as a profile's always)."""
     keys = list(keys)
-    links = [k for k in REAL_LINK_ROWS
-             if k == "artoo_tts_wav_rx" or (results is not None and k in results.get(exp, {}))]
+    got = results.get(exp, {}) if results is not None else {}
+    links = [k for k in REAL_LINK_ROWS if k in got or (k == "artoo_tts_wav_rx" and not measured_only)]
     at = keys.index("artoo_tts_wav") + 1
     keys[at:at] = links
     return keys
@@ -128,7 +130,7 @@ E1_LABELS = ["−10", "−5", "0", "5", "10", "clean"]
 def noise_table(results: dict, meta: dict) -> Table:
     cols = [c.name for c in E1_CONDS]
     labels = list(E1_LABELS)
-    keys = [k for k in _with_real_link(MAIN_ROWS, results, "e1") if k in MAIN_ROWS or k in results.get("e1", {})]
+    keys = _with_real_link(MAIN_ROWS, results, "e1", measured_only=True)
     rows = _system_rows(results, "e1", cols, "cer", meta, keys=keys, paper=PAPER["e1"])
     better = ["low"] * len(cols)
     _add_n(rows, results, "e1", cols, labels, better)
@@ -350,10 +352,8 @@ def rate_table(results: dict, meta: dict) -> Table | None:
     if 8 not in meta["experiments"]:
         return None
     rows = []
-    for key in _with_real_link(MAIN_ROWS, results, "e1"):
+    for key in _with_real_link(MAIN_ROWS, results, "e1", measured_only=True):
         label, role, _ = ALL_SYSTEMS[key]
-        if key not in MAIN_ROWS and key not in results["e1"]:
-            continue
         if key in meta["not_available"]:
             rows.append(Row(label, role, key, [None] * 3, [NA] * 3))
             continue
