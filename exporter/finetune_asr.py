@@ -18,7 +18,10 @@ textures), and with ``--p-room`` from channel.sample_room_channel
 ``--p-far`` from far, reverberant rooms (sample_far_channel),
 ``--p-voiced`` from voiced talkers and shouters (sample_voiced_channel),
 and with ``--p-mic`` any item also through a microphone (channel.random_mic),
-cut and normalised as the receiver does (data.receive_window).
+cut and normalised as the receiver does (data.receive_window). ``--fpt``
+speaks the cache at several chip lengths; with ``--read-stretch 2`` the fast
+chips are read as a bundle exported with ``--asr-stretch 2`` reads them, every
+log-mel frame twice (read_as_receiver).
 
 Writes OUT/last.pt every --ckpt-every steps (resumable with --resume) and
 OUT/best.pt (the lowest mean validation CER, checked every --val-every steps on
