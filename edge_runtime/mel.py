@@ -85,6 +85,13 @@ def logmel(wav: np.ndarray, cfg: AudioConfig = AUDIO) -> np.ndarray:
     return power_to_logmel(power, cfg)
 
 
+def stretch_frames(feats: np.ndarray, k: int) -> np.ndarray:
+    """Every log-mel frame ``k`` times: the reading that lets a receiver
+    trained on one chip read a chip 1/k as long (artoo.json ``asr_stretch``).
+    Training (exporter.finetune_asr --read-stretch) uses this same reading."""
+    return np.repeat(feats, k, axis=0) if k > 1 else feats
+
+
 def normalize_rms(wav: np.ndarray, target: float = AUDIO.target_rms, floor: float = 1e-5) -> np.ndarray:
     """Scale a window to a fixed RMS, so the ASR is independent of mic gain."""
     wav = np.asarray(wav, dtype=np.float32)

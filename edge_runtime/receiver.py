@@ -57,7 +57,7 @@ from . import align, equalize, framing, profiles, vocab
 from .auth import Key, ReplayGuard
 from .config import AUDIO, FRAME, FrameConfig
 from .expect import Expected, match as match_expected
-from .mel import logmel, normalize_rms
+from .mel import logmel, normalize_rms, stretch_frames
 from .preamble import DEFAULT_BLOCK, DEFAULT_THRESHOLD, MIN_SPACING_S, PreambleScanner, chirp
 
 log = logging.getLogger(__name__)
@@ -824,8 +824,7 @@ class Receiver:
                 self.stats["dereverberated"] += late
             else:
                 feats = logmel(normalize_rms(x))
-            if stretch > 1:
-                feats = np.repeat(feats, stretch, axis=0)
+            feats = stretch_frames(feats, stretch)
             lp = np.asarray(self.bundle.asr_logits(feats), np.float32)
         except Exception as e:  # a model failure must not stop the stream
             log.warning("ASR failed on the window at %.2f s: %s", start / SR, e)

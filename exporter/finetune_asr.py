@@ -47,6 +47,7 @@ import torch
 from edge_runtime import framing, vocab
 from edge_runtime.config import AUDIO, FRAME
 from edge_runtime.griffinlim import vocode
+from edge_runtime.mel import stretch_frames
 
 from . import channel as ch
 from .corpus import build_corpus, random_payload
@@ -131,8 +132,8 @@ def read_as_receiver(mel: np.ndarray, fpt: int, stretch: int) -> np.ndarray:
     with ``stretch`` k > 1 (artoo.json ``asr_stretch``), a chip of at most
     1/k of the shipped one is read with every frame repeated k times, as
     Receiver._asr does once its stretched reading wins; other items as heard."""
-    if stretch > 1 and fpt * stretch <= AUDIO.frames_per_token:
-        return np.repeat(mel, stretch, axis=0)
+    if fpt * stretch <= AUDIO.frames_per_token:
+        return stretch_frames(mel, stretch)
     return mel
 
 
@@ -227,18 +228,17 @@ def validation_set(cache: list, random_cache: list, doubled_cache: list, seed: i
     unknown = set(extra) - set(OPTIONAL_VAL_SETS)
     if unknown:
         raise ValueError(f"unknown validation sets: {sorted(unknown)}")
+    def heard(items: list, kind: str, rng: np.random.Generator) -> list[tuple[list[int], np.ndarray]]:
+        return [(seq, read_as_receiver(receive_window(wav, draw_channel(rng, kind, rooms), rng), fpt, stretch))
+                for seq, wav, fpt in items]
+
     out = {}
     for kind in (VAL_CHANNELS + (("room",) if rooms else ())
                  + tuple(k for k in OPTIONAL_VAL_SETS if k in extra)):
-        rng = validation_rng(seed, kind)
         items = {"random_ids": random_cache, "doubled": doubled_cache}.get(kind, cache)
-        out[kind] = [(seq, read_as_receiver(receive_window(wav, draw_channel(rng, kind, rooms), rng), fpt, stretch))
-                     for seq, wav, fpt in items]
+        out[kind] = heard(items, kind, validation_rng(seed, kind))
     for name, items in (rate_caches or {}).items():
-        rng = validation_rng(seed, name)
-        kind = RATE_CHANNELS[name][1]
-        out[name] = [(seq, read_as_receiver(receive_window(wav, draw_channel(rng, kind, rooms), rng), fpt, stretch))
-                     for seq, wav, fpt in items]
+        out[name] = heard(items, RATE_CHANNELS[name][1], validation_rng(seed, name))
     return out
 
 
