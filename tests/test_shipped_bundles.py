@@ -32,7 +32,7 @@ def bundles() -> tuple[ModelBundle, ModelBundle]:
     return ModelBundle.load(str(DEFAULT)), ModelBundle.load(str(MULTIRATE))
 
 
-def test_two_transmitters_two_receivers(bundles):
+def test_one_transmitter_two_receivers(bundles):
     default, multirate = bundles
     # both decode every profile: the default reads fast chips stretched (asr_stretch 2)
     assert default.profiles == multirate.profiles == ("fast", "normal", "robust")
