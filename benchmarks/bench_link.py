@@ -55,7 +55,6 @@ from edge_runtime.transmitter import Transmitter  # noqa: E402
 SR = AUDIO.sample_rate
 STEP = 320                      # 20 ms: the simulated audio callback
 LEAD = int(round(FRAME.lead_s * SR))
-TAIL = int(round(FRAME.tail_s * SR))
 
 
 @dataclass
@@ -74,7 +73,10 @@ class OnAir:
 
     @property
     def audible(self) -> tuple[int, int]:
-        return self.start + self.lead, self.start + len(self.audio) - TAIL
+        # the tail silence is the profile's (fast speaks 80 ms): end at the last sound
+        nz = np.flatnonzero(self.audio)
+        end = int(nz[-1]) + 1 if len(nz) else len(self.audio)
+        return self.start + self.lead, self.start + end
 
 
 class Air:

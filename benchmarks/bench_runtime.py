@@ -52,7 +52,7 @@ if not __package__ and str(REPO) not in sys.path:  # run as a script (python ben
 import numpy as np  # noqa: E402
 
 from edge_runtime import framing, vocab  # noqa: E402
-from edge_runtime.config import AUDIO, FRAME  # noqa: E402
+from edge_runtime.config import AUDIO  # noqa: E402
 from edge_runtime.griffinlim import vocode  # noqa: E402
 from edge_runtime.mel import logmel, normalize_rms  # noqa: E402
 from edge_runtime.preamble import assemble, message_offset  # noqa: E402
@@ -103,8 +103,8 @@ def bench_rx(bundle, runs: int) -> dict:
 
     tx = Transmitter(bundle=bundle)
     wav = tx.synthesize(TEXT20)
-    window = wav[message_offset():]                 # first token .. end of the tail
-    tail = int(round(FRAME.tail_s * SR))
+    window = wav[message_offset(tx.air_frame):]     # first token .. end of the tail
+    tail = int(round(tx.air_frame.tail_s * SR))
     assert len(window) > tail
 
     def decode():

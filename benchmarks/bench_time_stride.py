@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     # One transmitter (A's TTS) for both: the same audio reaches both receivers.
     tx = Transmitter(bundle=bundles["A"], seq_store=SeqStore(persist=False, start=0))
     wav = tx.synthesize(TEXT20)
-    window = wav[message_offset():]
+    window = wav[message_offset(tx.air_frame):]
 
     def decode(b):
         lp = b.asr_logits(logmel(normalize_rms(window)))

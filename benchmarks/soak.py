@@ -80,12 +80,12 @@ def text_order(n_msgs: int, pool_size: int, rng: np.random.Generator) -> list[in
 
 
 def schedule(n_msgs: int, seconds: float, msgs: list[tuple[str, np.ndarray, int]],
-             rng: np.random.Generator) -> tuple[list[Placed], list[S.Sent]]:
+             rng: np.random.Generator, lead_s: float = S.FRAME.lead_s) -> tuple[list[Placed], list[S.Sent]]:
     """Message k (text, audio, samples to its tokens' end) at a random place
-    inside slot k."""
+    inside slot k; ``lead_s``: the transmitter's lead silence (Transmitter.air_frame)."""
     slot = seconds / n_msgs
     placed, sent = [], []
-    off = int(round(S.FRAME.lead_s * SR))     # transmission start -> chirp start
+    off = int(round(lead_s * SR))             # transmission start -> chirp start
     for k, (text, wav, end) in enumerate(msgs[:n_msgs]):
         dur = len(wav) / SR
         lo, hi = k * slot + 0.3, (k + 1) * slot - dur - 0.3
@@ -101,7 +101,7 @@ def sequenced(tx: Any, texts: list[str], order: list[int]) -> list[tuple[str, np
     the next one its parity salting takes, as the Transmitter does); the audio
     of a (text, seq mod 16) pair is synthesised once."""
     cache: dict[tuple[int, int], tuple[np.ndarray, int, int]] = {}
-    tail = int(round(tx.profile.frame.tail_s * SR))
+    tail = int(round(tx.air_frame.tail_s * SR))
     out, seq = [], 0
     for i in order:
         key = (i, seq % framing.SEQ_MOD)
@@ -132,7 +132,7 @@ def run_soak(bundle: Any, minutes: float = 60.0, n_messages: int = 300, snr_db: 
     synth_s = time.perf_counter() - t0
     p_sig = float(np.mean([active_power(w) for _, w, _ in msgs]))
     noise_gain = np.float32(np.sqrt(p_sig / 10 ** (snr_db / 10)))
-    placed, sent = schedule(n_messages, seconds, msgs, rng)
+    placed, sent = schedule(n_messages, seconds, msgs, rng, lead_s=tx.air_frame.lead_s)
     loop = S.NoiseLoop(rng)
     for rel in loop.files:   # load (and cache) every recording now, so the harness's
         S.load_noise(rel)    # own memory does not grow during the measurement

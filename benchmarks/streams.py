@@ -371,8 +371,7 @@ class Synth:
     def __init__(self, tx: Any, gap_s: float = SEGMENT_GAP_S) -> None:
         self.tx = tx
         self.gap_s = float(gap_s)      # silence between the segments of a message
-        prof = getattr(tx, "profile", None)
-        self.frame = prof.frame if prof is not None else FRAME
+        self.frame = getattr(tx, "air_frame", FRAME)   # the layout it speaks
         self._cache: dict[tuple[int, ...], tuple[np.ndarray, int]] = {}
         self._next_seq = 0
 

@@ -15,7 +15,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from . import framing, profiles, vocab
-from .config import AUDIO, FRAME
+from .config import AUDIO, FRAME, FrameConfig
 from .griffinlim import vocode
 from .preamble import assemble
 from .seqstate import SeqStore
@@ -95,6 +95,13 @@ class Transmitter:
         self.seq_store = seq_store if seq_store is not None else SeqStore()
         self.last_seq: int | None = None
 
+    @property
+    def air_frame(self) -> FrameConfig:
+        """The frame layout this transmitter speaks: the bundle's frame with
+        its profile's lead and tail silence. Whatever locates a chirp or a
+        token in its audio (benchmarks, the soak) reads the layout here."""
+        return self.profile.frame_on(self.frame)
+
     # -- building blocks ----------------------------------------------------
     def token_audio(self, seg_tokens: Sequence[int]) -> np.ndarray:
         """TTS + Griffin-Lim for one framed segment, peak-normalised to 0.9."""
@@ -106,7 +113,7 @@ class Transmitter:
 
     def segment_audio(self, seg_tokens: Sequence[int]) -> np.ndarray:
         """One segment's complete transmission: lead, chirp, guard, tokens, tail."""
-        return assemble(self.token_audio(seg_tokens), self.profile.frame_on(self.frame), self.audio)
+        return assemble(self.token_audio(seg_tokens), self.air_frame, self.audio)
 
     # -- whole messages -----------------------------------------------------
     def segments(self, ids: Sequence[int], to: int | None = None,

@@ -154,7 +154,7 @@ def test_nav_keeps_the_air_for_a_third_robots_ack(bundle):
         first = next(o for o in air.on_air if o.robot == 1)
         mine = next(o for o in air.on_air if o.robot == 2 and o.kind == "data")
         assert rs[1].core.rx.stats["not_for_us"] >= 1
-        return (first.start + len(first.audio) - bl.TAIL) / bl.SR, mine.start / bl.SR
+        return first.audible[1] / bl.SR, mine.start / bl.SR
 
     nav = LinkTiming().nav_s
     end1, with_nav = run(LinkTiming())
@@ -179,7 +179,7 @@ def test_robust_send_is_acknowledged_after_its_last_copy(bundle):
     assert rs[1].core.rx.stats["duplicates"] == 2 and rs[1].core.stats["acks_stale"] == 0
     ack = next(o for o in air.on_air if o.kind == "ack")
     data = next(o for o in air.on_air if o.kind == "data")
-    assert ack.start >= data.start + len(data.audio) - bl.TAIL     # after the last copy
+    assert ack.start >= data.audible[1]     # after the last copy
 
 
 def test_robots_one_to_four_never_start_in_the_same_slot(bundle):
