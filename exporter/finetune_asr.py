@@ -185,7 +185,7 @@ class Batches(torch.utils.data.IterableDataset):
     def __iter__(self):
         torch.set_num_threads(1)
         info = torch.utils.data.get_worker_info()
-        rng = np.random.default_rng([self.seed, info.id if info else 0, int(time.time())])
+        rng = np.random.default_rng([self.seed, info.id if info else 0])   # seed + step: a resumed run draws fresh batches, a rerun the same ones
         while True:
             pick = rng.integers(0, len(self.cache), size=self.batch)
             mels, toks = [], []

@@ -542,3 +542,32 @@ def test_fast_chip_cotraining_with_the_mel_room_smoke(tmp_path):
     assert all(r["dur"] < 0.015 for r in rows)
     with pytest.raises(SystemExit):
         main(["--fpt", "0,6", "--out", str(tmp_path)])
+
+
+def test_batches_are_a_function_of_the_seed(monkeypatch):
+    """A fine-tune's batches depend on its seed (seed + step on resume) and
+    nothing else, not the clock, so a rerun of the same command draws the
+    same channels."""
+    import itertools
+    import time
+
+    import numpy as np
+    from exporter.finetune_asr import Batches
+
+    clock = itertools.count(1_700_000_000, 3600)     # an hour passes between reads
+    monkeypatch.setattr(time, "time", lambda: float(next(clock)))
+
+    rng = np.random.default_rng(1)
+    cache = [([2, 7 + i, 3], rng.standard_normal(2 * 1600).astype(np.float32) * 0.1, 6) for i in range(6)]
+
+    def first(seed: int):
+        return next(iter(Batches(cache, 3, seed, p_harsh=0.5)))
+
+    a, b, c = first(5), first(5), first(6)
+    assert all(torch_equal(x, y) for x, y in zip(a, b))
+    assert not all(torch_equal(x, y) for x, y in zip(a, c))
+
+
+def torch_equal(x, y) -> bool:
+    import torch
+    return x.shape == y.shape and bool(torch.equal(x, y))
