@@ -9,6 +9,9 @@ parity, EOS, tail and the gaps between segments; GGWave: its whole waveform).
   figure is symbols / second over the total air time;
 * long: one 140-character plain-text message, characters / second.
 
+Every profile is measured as it is and with ``--pack`` (long prose sent as
+an arithmetic code of its text, edge_runtime.packing; off by default).
+
 GGWave gets the same symbols, one byte each (a command as one byte).
 """
 from __future__ import annotations
@@ -73,16 +76,17 @@ def main(argv: list[str] | None = None) -> int:
     long_ids = vocab.encode(LONG_TEXT)
     bundle = S.load_bundle(a.models)
     rows = []
-    for name in profiles.PROFILES:
+    for name, pack in [(n, False) for n in profiles.PROFILES] + [(n, True) for n in profiles.PROFILES]:
         try:
-            tx = Transmitter(bundle=bundle, profile=name, seq_store=SeqStore(persist=False, start=0))
+            tx = Transmitter(bundle=bundle, profile=name, pack=pack, seq_store=SeqStore(persist=False, start=0))
         except profiles.ProfileError as e:
-            print(f"rates: skipped: {e}", file=sys.stderr)
+            if not pack:
+                print(f"rates: skipped: {e}", file=sys.stderr)
             continue
         secs = sum(artoo_seconds(tx, m) for m in msgs)
         long_s = artoo_seconds(tx, long_ids)
-        rows.append(dict(link=f"artoo-{name}", short_s=secs, symbols_per_s=n_sym / secs,
-                         long_s=long_s, chars_per_s=len(LONG_TEXT) / long_s,
+        rows.append(dict(link=f"artoo-{name}{' --pack' if pack else ''}", short_s=secs,
+                         symbols_per_s=n_sym / secs, long_s=long_s, chars_per_s=len(LONG_TEXT) / long_s,
                          segments_long=len(tx.segments(long_ids))))
     if ggwave_available():
         for proto in PROTOCOLS:
@@ -96,12 +100,12 @@ def main(argv: list[str] | None = None) -> int:
     fastest = next((r for r in rows if r["link"] == "ggwave-fastest"), None)
     print(f"{len(msgs)} messages of {SHORT[0]}-{SHORT[1]} symbols ({n_sym} symbols, half random "
           f"payloads, seed {a.seed}); long: {len(LONG_TEXT)} characters")
-    hdr = f"{'link':<16} {'short: air s':>12} {'symbols/s':>10} {'x ggwave-fastest':>17} {'long: air s':>12} {'chars/s':>8}"
+    hdr = f"{'link':<20} {'short: air s':>12} {'symbols/s':>10} {'x ggwave-fastest':>17} {'long: air s':>12} {'chars/s':>8}"
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
         ratio = f"{r['symbols_per_s'] / fastest['symbols_per_s']:.2f}" if fastest else "-"
-        print(f"{r['link']:<16} {r['short_s']:>12.2f} {r['symbols_per_s']:>10.2f} {ratio:>17} "
+        print(f"{r['link']:<20} {r['short_s']:>12.2f} {r['symbols_per_s']:>10.2f} {ratio:>17} "
               f"{r['long_s']:>12.2f} {r['chars_per_s']:>8.1f}")
     if a.json:
         Path(a.json).write_text(json.dumps(dict(n=len(msgs), symbols=n_sym, seed=a.seed, rows=rows), indent=1))

@@ -90,6 +90,10 @@ def build_parser() -> ArgumentParser:
                         "(the default models and models/multirate decode all three)")
     p.add_argument("--fec", type=int, choices=framing.LEVELS, default=None,
                    help=f"error-correction level: 1 light, 2 default, 3 strong (default {framing.DEFAULT_LEVEL})")
+    p.add_argument("--pack", action="store_true",
+                   help="send long prose packed (an arithmetic code of the text: about 0.6 of the "
+                        "tokens) when that is shorter; for quiet air only, since packed symbols "
+                        "are read worse in rooms and loud noise. Every receiver reads it")
     p.add_argument("--reliable", action="store_true",
                    help="wait for the destination's acknowledgement and retransmit (needs --to "
                         "and --listen)")
@@ -254,7 +258,8 @@ def _main(argv: list[str] | None) -> int:
         return _send_listening(a, key, lock)
     try:
         tx = Transmitter(bundle=load_bundle(a.models, a.threads, roles=("tts",)), gl_iters=a.gl_iters,
-                         sender=0 if a.id is None else a.id, fec=a.fec, key=key, profile=a.profile)
+                         sender=0 if a.id is None else a.id, fec=a.fec, key=key, profile=a.profile,
+                         pack=a.pack)
     except profiles.ProfileError as e:
         raise CliError(str(e)) from e
     sr = tx.sample_rate
@@ -308,7 +313,7 @@ def _send_listening(a: argparse.Namespace, key, lock: PlayLock) -> int:
     try:
         link = Link(0 if a.id is None else a.id, mic=a.listen, speaker=a.device, key=key,
                     fec=a.fec, profile=a.profile, retries=a.retries, bundle=load_bundle(a.models, a.threads),
-                    volume=a.volume, ack=False, play=lock.wrap(audio_io.play))
+                    volume=a.volume, ack=False, play=lock.wrap(audio_io.play), pack=a.pack)
     except profiles.ProfileError as e:
         raise CliError(str(e)) from e
     failed = bad = sent = 0

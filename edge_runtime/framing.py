@@ -23,9 +23,18 @@ per sender and survives across processes (:mod:`edge_runtime.seqstate`), so
 two ``artoo-tx`` calls with the same text are two messages; receivers drop
 duplicates by (sender, seq) only.
 
+Packing (:mod:`.packing`, an option: ``pack``, off by default). A packing
+transmitter sends a message *packed* when that takes fewer tokens: its
+payload is then the base-123 arithmetic code of its ids under a frozen model
+of English text, always in the segmented layout, with bit 16 of the
+message-CRC field set (the CRC covers the flag). The receiver always
+unpacks such a message after reassembly and refuses it unless it is the
+canonical code of some message. Prose packs to about 0.6 of its tokens;
+commands, codes and random ids never gain, so they go out as they are.
+
 Extras, in the *last* segment only: a segmented message carries a CRC-16 over
-the whole message (3 digits) so that segments of different messages can never
-be delivered as one; an authenticated message carries seq bits 4..15
+the whole message (3 digits; bit 16 is the packed flag) so that segments of
+different messages can never be delivered as one; an authenticated message carries seq bits 4..15
 (2 digits) and a 36-bit truncated HMAC-SHA256 tag (6 digits, :mod:`.auth`).
 
 Why SOS and EOS stay: without them the shipped ASR (trained on SOS..EOS frames)
@@ -39,7 +48,8 @@ transmitter *salts* the codeword: it advances the sequence number (single
 segment, 16 values on the air) or the SALT digit (segmented, 64) until every
 parity symbol is speakable (p ~ (123/128)^r per try; 1.6 tries on average at
 r = 12). When no sequence value works (p ~ 2e-3 at --fec 3), a one-segment
-message goes out in the segmented layout. A decoded codeword with an
+message goes out in the segmented layout; a packed message that cannot be
+salted goes out unpacked. A decoded codeword with an
 unspeakable symbol is rejected.
 
 Parity and the FEC level (``--fec``). ``r = CHECK_SYMBOLS + c`` where the
@@ -92,7 +102,7 @@ from dataclasses import dataclass, field
 from math import comb
 from typing import Callable, Iterable, Sequence
 
-from . import rs
+from . import packing, rs
 from .config import FRAME
 from .vocab import BLANK, EOS, PAD, SOS, SPACE, TOKENS, UNK, VOCAB_SIZE
 
@@ -127,6 +137,9 @@ SEQ_EXT_DIGITS = 2
 TAG_DIGITS = 6          # 36 bits
 FLAG_SEGMENTED = 0x20
 FLAG_AUTH = 0x10
+# Bit 16 of the message-CRC field (18 bits on the air): the message is
+# packed (edge_runtime.packing).
+MSG_PACKED = 1 << 16
 
 FORBIDDEN = frozenset({BLANK, PAD, SOS, EOS, UNK})
 SPEAKABLE = tuple(i for i in range(VOCAB_SIZE) if i not in FORBIDDEN)
@@ -336,8 +349,15 @@ def _from_digits(toks: Sequence[int]) -> int:
     return v
 
 
-def message_crc(sender: int, dest: int, seq: int, count: int, ids: Sequence[int]) -> int:
-    return crc16([sender, dest, seq % SEQ_MOD, count - 1, *ids])
+def message_crc(sender: int, dest: int, seq: int, count: int, ids: Sequence[int],
+                packed: bool = False) -> int:
+    """CRC-16 over a segmented message as it is on the air (``ids``: the
+    packed payload of a packed one, whose flag it covers too)."""
+    return crc16([sender, dest, seq % SEQ_MOD, (count - 1) | (0x80 if packed else 0), *ids])
+
+
+def _crc_field(crc: int, packed: bool) -> int:
+    return crc | (MSG_PACKED if packed else 0)
 
 
 # ----------------------------------------------------------------------------- segments
@@ -356,6 +376,7 @@ class Segment:
     msg_crc: int | None = None  # last segment of a segmented message
     tag: int | None = None      # last segment of an authenticated message
     corrected: int = 0          # symbols the FEC corrected (errors + erasures)
+    packed: bool = False        # last segment of a packed message
 
     @property
     def last(self) -> bool:
@@ -401,12 +422,15 @@ def _split(ids: list[int], level: int, auth: bool, segmented: bool = False,
 
 def frame_message(ids: Sequence[int], seq: int = 0, *, sender: int = 0, dest: int = BROADCAST,
                   level: int = DEFAULT_LEVEL, tag_fn: TagFn | None = None,
-                  max_tries: int = 256, max_tokens: int = MAX_SEGMENT_TOKENS) -> Framed:
+                  max_tries: int = 256, max_tokens: int = MAX_SEGMENT_TOKENS,
+                  pack: bool = False) -> Framed:
     """Frame a message. ``seq`` is the sender's next free counter value; the
     frame uses the first value >= seq whose parity is speakable (salting) and
     reports it. ``tag_fn(sender, dest, seq16, ids) -> 36-bit tag`` turns on
     authentication (:func:`edge_runtime.auth.Key.tag`). ``max_tokens``: the
     longest segment, SOS..EOS (:attr:`edge_runtime.profiles.Profile.max_segment_tokens`).
+    ``pack``: send the message packed (:mod:`edge_runtime.packing`, always in
+    the segmented layout) when that takes fewer tokens than sending it as it is.
 
     Raises FrameError for an empty message, ids outside the payload alphabet
     (4, 6..127), addresses out of range, a bad level, or too many segments.
@@ -433,6 +457,10 @@ def frame_message(ids: Sequence[int], seq: int = 0, *, sender: int = 0, dest: in
     if len(ids) > limit:
         raise FrameError(f"message too long: {len(ids)} tokens (at most {limit} at --fec {level})")
     seq = int(seq)
+
+    def done(raw: Framed) -> Framed:
+        return _frame_packed(ids, raw, sender, dest, level, tag_fn, max_tokens) if pack else raw
+
     if len(chunks) == 1:
         # A single segment is salted by its sequence number, which has only
         # SEQ_MOD values on the air (AUTH_SEQ_MOD with a tag). At --fec 3
@@ -441,30 +469,56 @@ def frame_message(ids: Sequence[int], seq: int = 0, *, sender: int = 0, dest: in
         for q in range(seq, seq + min(max_tries, SEQ_MOD)):
             segs = _frame_all(chunks, ids, q, sender, dest, level, tag_fn)
             if segs is not None:
-                return Framed(segs, q)
+                return done(Framed(segs, q))
         if max_payload(level, segmented=True, last=True, auth=auth, max_tokens=max_tokens) < 1:
             raise FrameError("could not salt the frame (no speakable parity)")
         chunks = _split(ids, level, auth, segmented=True, max_tokens=max_tokens)
     segs = _frame_all(chunks, ids, seq, sender, dest, level, tag_fn, segmented=True)
     if segs is None:   # p ~ 0.67^64 per segment at --fec 3
         raise FrameError("could not salt the frame (no speakable parity)")
-    return Framed(segs, seq)
+    return done(Framed(segs, seq))
+
+
+def _tokens(segments: list[list[int]]) -> int:
+    return sum(len(s) for s in segments)
+
+
+def _frame_packed(ids: list[int], raw: Framed, sender: int, dest: int, level: int,
+                  tag_fn: TagFn | None, max_tokens: int) -> Framed:
+    """``raw``, or the packed framing of ``ids`` (same seq) if it is shorter."""
+    raw_head = SINGLE_HEADER if len(raw.segments) == 1 else SEG_HEADER + MSG_CRC_DIGITS
+    if len(ids) + raw_head <= 1 + SEG_HEADER + MSG_CRC_DIGITS:
+        return raw                  # a command or two: packing cannot pay for its header
+    wire = packing.pack(ids)
+    if len(wire) + SEG_HEADER + MSG_CRC_DIGITS >= len(ids) + raw_head:
+        return raw                  # no shorter, even before parity and segment overhead
+    chunks = _split(wire, level, tag_fn is not None, segmented=True, max_tokens=max_tokens)
+    if len(chunks) > MAX_SEGMENTS:
+        return raw
+    segs = _frame_all(chunks, wire, raw.seq, sender, dest, level, tag_fn, segmented=True,
+                      msg_ids=ids)
+    return raw if segs is None or _tokens(segs) >= _tokens(raw.segments) else Framed(segs, raw.seq)
 
 
 def _frame_all(chunks, ids, q, sender, dest, level, tag_fn,
-               segmented: bool = False) -> list[list[int]] | None:
+               segmented: bool = False, msg_ids: Sequence[int] | None = None) -> list[list[int]] | None:
+    """Segments of ``chunks`` (``ids`` split), or None if some segment has no
+    speakable parity. ``msg_ids``: the message a packed ``ids`` packs (its
+    tag is over the message itself)."""
     count = len(chunks)
     segmented = segmented or count > 1
     auth = tag_fn is not None
+    packed = msg_ids is not None
     flags = (FLAG_SEGMENTED if segmented else 0) | (FLAG_AUTH if auth else 0)
     head = [digit(sender), digit(dest), digit(flags | (q % SEQ_MOD))]
     extras: list[int] = []
     if segmented:
-        extras += _to_digits(message_crc(sender, dest, q, count, ids), MSG_CRC_DIGITS)
+        extras += _to_digits(_crc_field(message_crc(sender, dest, q, count, ids, packed), packed),
+                             MSG_CRC_DIGITS)
     if auth:
         q16 = q % AUTH_SEQ_MOD
         extras += _to_digits(q16 >> 4, SEQ_EXT_DIGITS)
-        extras += _to_digits(tag_fn(sender, dest, q16, ids), TAG_DIGITS)
+        extras += _to_digits(tag_fn(sender, dest, q16, ids if msg_ids is None else msg_ids), TAG_DIGITS)
     out = []
     for k, chunk in enumerate(chunks):
         tail = extras if k == count - 1 else []
@@ -508,6 +562,7 @@ def _parse_data(data: Sequence[int], level: int, corrected: int) -> Segment | No
         index, count, body = 0, 1, list(data[SINGLE_HEADER:])
     last = index == count - 1
     msg_crc = tag = None
+    packed = False
     if last and auth:
         if len(body) < SEQ_EXT_DIGITS + TAG_DIGITS + 1:
             return None
@@ -520,14 +575,15 @@ def _parse_data(data: Sequence[int], level: int, corrected: int) -> Segment | No
     if last and segmented:
         if len(body) < MSG_CRC_DIGITS + 1:
             return None
-        msg_crc = _from_digits(body[-MSG_CRC_DIGITS:])
-        if not 0 <= msg_crc <= 0xFFFF:
+        field = _from_digits(body[-MSG_CRC_DIGITS:])
+        if not 0 <= field <= 0xFFFF | MSG_PACKED:
             return None
+        msg_crc, packed = field & 0xFFFF, bool(field & MSG_PACKED)
         body = body[:-MSG_CRC_DIGITS]
     if not body or any(t not in PAYLOAD_IDS for t in body):
         return None
     return Segment(sender, dest, seq, index, count, tuple(body), level, auth, msg_crc, tag,
-                   corrected)
+                   corrected, packed)
 
 
 def guess_payload(tokens: Sequence[int]) -> list[int]:
@@ -719,9 +775,15 @@ class Reassembler:
         segs = tuple(part.segments[i] for i in range(seg.count))
         ids = [i for s in segs for i in s.payload]
         lastseg = segs[-1]
+        packed = lastseg.packed
         if lastseg.msg_crc is not None and lastseg.msg_crc != message_crc(
-                seg.sender, lastseg.dest, lastseg.seq, seg.count, ids):
+                seg.sender, lastseg.dest, lastseg.seq, seg.count, ids, packed):
             return None               # segments of different messages
+        if packed:
+            try:
+                ids = packing.unpack(ids)
+            except packing.PackError:
+                return None
         msg = Assembled(lastseg.sender, lastseg.dest, lastseg.seq, ids, segs)
         self._history[key] = (t, msg)
         self._history.move_to_end(key)

@@ -838,7 +838,8 @@ class Link:
             ...
 
     ``mic``/``speaker``: device name substrings or indices (None: default).
-    ``ack``: acknowledge messages addressed to us (default True). A capture
+    ``ack``: acknowledge messages addressed to us (default True). ``pack``:
+    send long prose packed (:class:`edge_runtime.Transmitter`). A capture
     thread feeds the microphone to :class:`LinkCore` in 20 ms steps and hands
     what it asks for to a :class:`Speaker`.
     """
@@ -851,7 +852,7 @@ class Link:
                  ack: bool = True, retries: int = 3, accept_from: Sequence[int] | None = None,
                  timing: LinkTiming = LinkTiming(), bundle: Any = None, seq_store: Any = None,
                  replay_state: str | None = None, volume: float = 1.0,
-                 play: Any = None) -> None:
+                 play: Any = None, pack: bool = False) -> None:
         from . import audio_io
         from .receiver import Receiver
         from .transmitter import Transmitter
@@ -863,7 +864,7 @@ class Link:
         mic_idx = audio_io.find_device(mic, kind="input") if mic is not None else None
         spk_idx = audio_io.find_device(speaker, kind="output") if speaker is not None else None
         tx = Transmitter(bundle=bundle, sender=id, fec=fec, key=key, seq_store=seq_store,
-                         profile=profile)
+                         profile=profile, pack=pack)
         rx = Receiver(bundle=bundle, my_id=id, accept_from=accept_from, key=key,
                       replay_state=replay_state)
         self.core = LinkCore(tx, rx, ack=ack, retries=retries, timing=timing)

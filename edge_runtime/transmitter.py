@@ -1,6 +1,6 @@
 """Transmitter: text -> the waveform of a whole Artoo transmission.
 
-    text --vocab.encode--> ids --framing.frame_message (FEC, seq, tag)--> segments
+    text --vocab.encode--> ids --framing.frame_message (packing, FEC, seq, tag)--> segments
     segment tokens --TTS (ONNX)--> 40-bin log-mel --Griffin-Lim--> token audio
     token audio --peak 0.9--> preamble.assemble (lead, chirp, guard, tokens, tail)
 
@@ -59,13 +59,18 @@ class Transmitter:
     optional :class:`edge_runtime.auth.Key` that signs every message, and
     ``seq_store`` where the per-sender sequence number lives (default: the
     state file of :mod:`edge_runtime.seqstate`, shared by every process).
+    ``pack``: send a message packed (:mod:`edge_runtime.packing`) when that
+    takes fewer tokens. Off by default: packed symbols read like random
+    payloads, which the receiver reads worse than prose in rooms and loud
+    noise (docs/frame_v2.md, "Packed long messages"); every receiver of this
+    version reads both.
     """
 
     def __init__(self, models_dir: str | None = None, bundle: Any = None,
                  gl_iters: int | None = None, threads: int = 1, *, sender: int = 0,
                  fec: int | None = None, key: Any = None,
                  seq_store: SeqStore | None = None,
-                 profile: str | profiles.Profile | None = None) -> None:
+                 profile: str | profiles.Profile | None = None, pack: bool = False) -> None:
         if not 0 <= int(sender) < framing.N_DIGITS:
             raise framing.FrameError(f"sender id must be 0..63, got {sender}")
         self.profile = profiles.get(profile)
@@ -92,6 +97,7 @@ class Transmitter:
         self.sender = int(sender)
         self.fec = int(fec)
         self.key = key
+        self.pack = bool(pack)
         self.seq_store = seq_store if seq_store is not None else SeqStore()
         self.last_seq: int | None = None
 
@@ -130,7 +136,8 @@ class Transmitter:
 
         def frame(q: int):
             f = framing.frame_message(ids, q, sender=self.sender, dest=dest, level=self.fec,
-                                      tag_fn=tag_fn, max_tokens=self.profile.max_segment_tokens)
+                                      tag_fn=tag_fn, max_tokens=self.profile.max_segment_tokens,
+                                      pack=self.pack)
             return f.seq, f
 
         if seq is not None:
