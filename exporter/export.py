@@ -665,15 +665,21 @@ def build_manifest_base(ck: dict, ckpt_path: Path, ckpt_sha: str, source: Path, 
 
 
 def decodable_profiles(ck: dict) -> list[str]:
-    """The speaking-rate profiles this receiver was trained to read: those
-    whose chip is among the frames per token of its fine-tune (``--fpt``;
-    a receiver fine-tuned without it knows the shipped chip only)."""
+    """The speaking-rate profiles this receiver was trained to read plainly:
+    those whose chip is among the frames per token of its fine-tune
+    (``--fpt``; a receiver fine-tuned without it knows the shipped chip
+    only). Chips the fine-tune read stretched (``--read-stretch`` k:
+    exporter.finetune_asr.read_as_receiver) reached the ASR k times longer,
+    so they count as that chip; the manifest's ``asr_stretch`` says that the
+    receiver may read them so."""
     args = (ck.get("finetune") or {}).get("args") or {}
     try:
         fpts = {int(v) for v in str(args.get("fpt", AUDIO.frames_per_token)).split(",") if v.strip()}
+        k = int(args.get("read_stretch") or 1)
     except ValueError:
-        fpts = {AUDIO.frames_per_token}
-    return [name for name, p in PROFILES.items() if p.frames_per_token in fpts]
+        fpts, k = {AUDIO.frames_per_token}, 1
+    read = {f * k if f * k <= AUDIO.frames_per_token else f for f in fpts}
+    return [name for name, p in PROFILES.items() if p.frames_per_token in read]
 
 
 # ----------------------------------------------------------------------------- main

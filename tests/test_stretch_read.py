@@ -119,7 +119,7 @@ def test_the_stretched_read_is_one_of_the_early_attempts(stretched, monkeypatch)
 
     monkeypatch.setattr(Receiver, "_read", read)
     monkeypatch.setattr(Receiver, "_asr", asr)
-    x = _stream(stretched, "fast", texts=("a message lost in noise",), noise=0.5, seed=3)
+    x = _stream(stretched, "fast", texts=("a message lost in noise",), noise=0.7, seed=3)
     rx = Receiver(bundle=stretched)
     assert not [m for m in feed_all(rx, x) if m.valid]
     assert rx.stats["detections"] == 1 and rx.stats["stretched"] == 1
@@ -186,3 +186,18 @@ def test_an_expected_ack_spoken_fast_is_matched_on_the_stretched_reading(stretch
     assert rx.stats["matched"] == 1 and rx.stats["stretched"] == 1
     wrong, _ = heard(expect.expected_ack(6, sender=3, dest=1, level=1, profile="fast"))
     assert wrong == []
+
+
+def test_the_export_counts_stretched_chips_as_the_chip_they_were_read_at():
+    """artoo-export's "profiles" are the chips the receiver learnt to read
+    plainly: a fast chip fine-tuned with --read-stretch 2 reached the ASR as
+    a normal one, so only asr_stretch makes fast decodable."""
+    from exporter.export import decodable_profiles
+
+    def ft(**args):
+        return {"finetune": {"args": {k: str(v) for k, v in args.items()}}}
+
+    assert decodable_profiles(ft(fpt="6,6,3")) == ["fast", "normal", "robust"]
+    assert decodable_profiles(ft(fpt="6,6,3", read_stretch=2)) == ["normal", "robust"]
+    assert decodable_profiles(ft(fpt="6", read_stretch=2)) == ["normal", "robust"]
+    assert decodable_profiles(ft(fpt="3", read_stretch=1)) == ["fast"]
