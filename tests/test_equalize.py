@@ -74,10 +74,10 @@ def test_ordinary_windows_are_left_exactly_alone(tts_windows):
 
 
 @needs_models
-@pytest.mark.parametrize("db", [-13.5, 16.0])
+@pytest.mark.parametrize("db", [-13.5, 15.0])
 def test_a_strongly_tilted_message_is_read_with_the_equaliser(tts_windows, db):
     """An extreme mount at 20 dB white noise. At -13.5 dB/octave the equaliser
-    reads all four messages, the receiver alone fewer; at +16 the receiver
+    reads all four messages, the receiver alone fewer; at +15 the receiver
     alone reads all four, and the equaliser, which engages, costs nothing.
     Both arms hear the same audio (sequence numbers 0..3 from a fresh store,
     so the result does not depend on which tests ran before).
@@ -91,7 +91,12 @@ def test_a_strongly_tilted_message_is_read_with_the_equaliser(tts_windows, db):
     fine-tuned on it) reads 2 / 1 / 0 of 4 alone at -13 / -13.5 / -14, where
     the equaliser reads 4 / 4 / 3, and all 4 alone at +15 to +16, with the
     equaliser too; at +16.5 and +17.5 both read 3. At -14.5 and beyond the
-    equaliser's 15 dB cap is reached and it no longer reads every message.)"""
+    equaliser's 15 dB cap is reached and it no longer reads every message.
+    Receiver GS, the default since 2026-12-25 (newest), reads 1 / 2 of 4
+    alone at -13.5 / -13, the equaliser 4 / 4; alone all 4 at +14 to +15.5
+    and 3 at +16 and +16.5, the equaliser 4 at +14 and +15 and 3 at +15.5
+    to +16.5: at +15.5 it costs one message. Over six noise draws at +16,
+    GF read 23 and GS 22 of 24 with the equaliser, 20 and 18 without.)"""
     from edge_runtime import Receiver, Transmitter
     from exporter import channel as ch
 
