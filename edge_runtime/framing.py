@@ -104,7 +104,7 @@ from typing import Callable, Iterable, Sequence
 
 from . import packing, rs
 from .config import FRAME
-from .vocab import BLANK, EOS, PAD, SOS, SPACE, TOKENS, UNK, VOCAB_SIZE
+from .vocab import BLANK, EOS, PAD, PAYLOAD_ALPHABET, SOS, TOKENS, UNK, VOCAB_SIZE
 
 DIGIT_BASE = 6          # digit d is token id DIGIT_BASE + d
 N_DIGITS = 64
@@ -143,7 +143,7 @@ MSG_PACKED = 1 << 16
 
 FORBIDDEN = frozenset({BLANK, PAD, SOS, EOS, UNK})
 SPEAKABLE = tuple(i for i in range(VOCAB_SIZE) if i not in FORBIDDEN)
-PAYLOAD_IDS = frozenset(i for i in range(SPACE, VOCAB_SIZE) if i != UNK)
+PAYLOAD_IDS = frozenset(PAYLOAD_ALPHABET)
 _SPEAKABLE = bytes(0 if i in FORBIDDEN else 1 for i in range(VOCAB_SIZE))
 
 # Candidate words the receiver may try per detection (see Receiver): up to

@@ -2,13 +2,15 @@
 
 Every payload token is one of 123 ids and costs one chip, whatever it says;
 English prose carries about 4 bits a character, so a 140-character sentence
-spoken token by token wastes almost half its air time. A message that needs
-two or more segments is therefore sent *packed* when that takes fewer tokens
-(:func:`edge_runtime.framing.frame_message`): its payload ids are replaced by
-the base-123 digits, each again a payload id, of an arithmetic code under a
-frozen order-1 model (which token follows which, ``pack_model.npy``, built by
-``exporter/pack_model.py`` from ordinary English prose). One-segment messages
-are never packed, so robot commands and short codes go out exactly as before.
+spoken token by token wastes almost half its air time. A transmitter that
+packs (``--pack``, off by default) sends a message *packed* when that takes
+fewer tokens (:func:`edge_runtime.framing.frame_message`): its payload ids
+are replaced by the base-123 digits, each again a payload id, of an
+arithmetic code under a frozen order-1 model (which token follows which,
+``pack_model.npy``, built by ``exporter/pack_model.py`` from ordinary English
+prose). Commands, codes and random ids never get shorter, so they go out as
+they are. Off by default: packed symbols read like random ids, which the
+receiver reads worse than prose in rooms and loud noise (docs/frame_v2.md).
 
 The code is exact (Python integers, no rounding): the message's interval is
 ``[low, low + width) / den``, narrowed by each token's frequency and last by
@@ -26,13 +28,13 @@ from typing import Sequence
 
 import numpy as np
 
-from .vocab import SPACE, UNK, VOCAB_SIZE
+from .vocab import PAYLOAD_ALPHABET
 
 MODEL_FILE = "pack_model.npy"
 # The table is part of the protocol: both ends must hold this one.
 PACK_MODEL_SHA256 = "b37a5225f2d41caad4834a6a1f46df14ea26b580bc98eaf34d67d39a2923de73"
 # Payload ids in order: digit j of a packed word is SYMBOLS[j].
-SYMBOLS = tuple(i for i in range(SPACE, VOCAB_SIZE) if i != UNK)
+SYMBOLS = PAYLOAD_ALPHABET
 INDEX = {t: j for j, t in enumerate(SYMBOLS)}
 BASE = len(SYMBOLS)               # 123
 END = BASE                        # the model's end-of-message symbol
@@ -132,8 +134,3 @@ def unpack(packed: Sequence[int]) -> list[int]:
     if pack(out) != list(packed):
         raise PackError("not the canonical packing of its message")
     return out
-
-
-def packed_length(ids: Sequence[int]) -> int:
-    """Tokens of the packed payload."""
-    return len(pack(ids))

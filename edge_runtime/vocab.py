@@ -44,6 +44,9 @@ TOKEN_TO_ID: dict[str, int] = {t: i for i, t in enumerate(TOKENS)}
 _BRACKETED = {t.upper(): i for i, t in enumerate(TOKENS) if t.startswith("<") and i >= FIRST_RESERVED}
 _MAX_BRACKET = max(len(t) for t in _BRACKETED)
 SPECIAL_IDS = frozenset({BLANK, PAD, SOS, EOS, UNK})
+# What a message may carry: space and every printable token (unk excepted),
+# in id order (edge_runtime.framing's payload alphabet, packing's digits).
+PAYLOAD_ALPHABET: tuple[int, ...] = tuple(i for i in range(SPACE, VOCAB_SIZE) if i != UNK)
 
 
 class VocabError(ValueError):
