@@ -4,12 +4,12 @@ Receiver on streams (edge_runtime.packing).
     python benchmarks/bench_packing.py [--n 60] [--seed 16] [--models DIR]
         [--profile normal] [--conditions clean,mixed_-5dB,...] [--json FILE]
 
-The messages are prose (no robot commands, 15 tokens or more) that the
-transmitter would pack: the held-out corpus split's, then fresh ones from
-the corpus's English generator, in a seeded order; both
+The messages are prose (no robot commands or reserved tokens, 15 tokens or
+more) that a packing transmitter would pack: the held-out corpus split's,
+then fresh ones from the corpus's English generator, in a seeded order; both
 streams of a row carry the same messages at the same places in the same
-noise, once packed (the default) and once spoken token by token
-(``Transmitter(pack=False)``). Air time counts everything (lead, chirp,
+noise, once packed (``Transmitter(pack=True)``, ``--pack``) and once spoken
+token by token (the default). Air time counts everything (lead, chirp,
 header, parity, tail, the gaps between segments).
 """
 from __future__ import annotations
@@ -53,8 +53,7 @@ def prose(n: int, seed: int, profile: profiles.Profile) -> list[list[int]]:
         if len(out) >= n:
             break
         text = vocab.decode(ids)
-        if text in seen or len(ids) < 15 or any(vocab.is_command(i) or vocab.TOKENS[i].startswith("<")
-                                                for i in ids):
+        if text in seen or len(ids) < 15 or any(vocab.TOKENS[i].startswith("<") for i in ids):
             continue
         seen.add(text)
         a = framing.frame_message(ids, 0, level=fec, max_tokens=top, pack=False)
